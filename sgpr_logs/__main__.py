@@ -1,0 +1,3 @@
+from sgpr_logs.cli import main
+
+main()

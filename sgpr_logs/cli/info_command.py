@@ -1,0 +1,13 @@
+"""Commands of this module are added to the shared app on import (filled in by its issue)."""
+
+from __future__ import annotations
+
+from sgpr_logs.cli.app import app
+
+
+@app.command()
+def version() -> None:
+    """Print the sgpr-logs version."""
+    from sgpr_logs import __version__
+
+    print(__version__)

@@ -1,0 +1,63 @@
+"""Typed errors raised by library code; only the CLI turns them into messages and exit codes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class SgprError(Exception):
+    """Base of every error that is the user's input, not a bug: the CLI prints it on one line."""
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | Path | None = None,
+        topic: str | None = None,
+        option: str | None = None,
+    ) -> None:
+        self.message = message
+        self.path = None if path is None else str(path)
+        self.topic = topic
+        self.option = option
+        super().__init__(self.one_line())
+
+    def one_line(self) -> str:
+        parts = []
+        if self.path:
+            parts.append(self.path)
+        if self.topic:
+            parts.append(f"topic {self.topic}")
+        where = ": ".join(parts)
+        text = f"{where}: {self.message}" if where else self.message
+        if self.option:
+            text += f" (use {self.option})"
+        return " ".join(text.split())
+
+
+class LogReadError(SgprError):
+    """The log cannot be opened or read (missing, not a bag, unreadable)."""
+
+
+class TopicError(SgprError):
+    """A topic role is missing, ambiguous or names a topic that is not in the log."""
+
+
+class MessageDecodeError(SgprError):
+    """A message cannot be decoded (unknown type, inconsistent PointCloud2 layout)."""
+
+
+class PoseError(SgprError):
+    """Poses are missing, do not cover the scans, or a TF chain cannot be resolved."""
+
+
+class LabelError(SgprError):
+    """Labels are missing or do not match the cloud (count, stamp, field type)."""
+
+
+class ConfigError(SgprError):
+    """A configuration file or option is invalid."""
+
+
+class ModelError(SgprError):
+    """Weights cannot be loaded or do not fit the network."""

@@ -1,0 +1,60 @@
+"""Plain records passed from the reader to the later stages; they know nothing of file formats."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One LiDAR cloud: points in the sensor frame `frame_id`, finite rows only.
+
+    `labels` is the raw per-point label (SemanticKITTI style uint32: class in the low 16 bits,
+    instance in the high 16), or None when the log carries none.
+    """
+
+    stamp_ns: int
+    frame_id: str
+    xyz: np.ndarray  # (N, 3) float32
+    labels: np.ndarray | None  # (N,) uint32 or None
+    topic: str = ""
+    index: int = 0  # position of this cloud within its topic, 0-based
+    log_time_ns: int = 0
+
+    @property
+    def num_points(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """A rigid transform parent <- child at a stamp: p_parent = R @ p_child + t."""
+
+    stamp_ns: int
+    parent_frame: str
+    child_frame: str
+    translation: np.ndarray  # (3,) float64
+    rotation_xyzw: np.ndarray  # (4,) float64, unit quaternion (x, y, z, w), scipy order
+    topic: str = ""
+    is_static: bool = False
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 homogeneous transform."""
+        from scipy.spatial.transform import Rotation
+
+        m = np.eye(4)
+        m[:3, :3] = Rotation.from_quat(self.rotation_xyzw).as_matrix()
+        m[:3, 3] = self.translation
+        return m
+
+
+@dataclass(frozen=True)
+class PosedScan:
+    """A scan with the pose of its sensor frame in the fixed frame at the scan stamp."""
+
+    scan: Scan
+    pose: np.ndarray  # (4, 4) float64, fixed <- sensor
+    gt_pose: np.ndarray | None = None  # (4, 4) ground truth, when given
+    extras: dict = field(default_factory=dict)
