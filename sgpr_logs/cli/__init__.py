@@ -6,14 +6,13 @@ from __future__ import annotations
 import logging
 import sys
 
-from sgpr_logs.cli.app import app
-
 # Each module adds its commands to `app` on import.
-from sgpr_logs.cli import detect_commands as _detect_commands  # noqa: F401, E402
-from sgpr_logs.cli import graph_commands as _graph_commands  # noqa: F401, E402
-from sgpr_logs.cli import info_command as _info_command  # noqa: F401, E402
-from sgpr_logs.cli import model_commands as _model_commands  # noqa: F401, E402
-from sgpr_logs.cli import simulate_command as _simulate_command  # noqa: F401, E402
+from sgpr_logs.cli import detect_commands as _detect_commands  # noqa: F401
+from sgpr_logs.cli import graph_commands as _graph_commands  # noqa: F401
+from sgpr_logs.cli import info_command as _info_command  # noqa: F401
+from sgpr_logs.cli import model_commands as _model_commands  # noqa: F401
+from sgpr_logs.cli import simulate_command as _simulate_command  # noqa: F401
+from sgpr_logs.cli.app import app
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
