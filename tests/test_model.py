@@ -110,17 +110,32 @@ def test_masking_padding_would_break_the_reference(reference: tuple[SGPRModel, d
     assert abs(unpadded - REFERENCE[(0, 3)]) > 1e-3
 
 
-@pytest.mark.parametrize("order", ["query-first", "mean", "max"])
-def test_score_matrix_equals_full_pairwise_forward(order: str) -> None:
-    rng = np.random.default_rng(5)
-    torch.manual_seed(5)
+def random_net(seed: int) -> SGPRNet:
+    torch.manual_seed(seed)
     net = SGPRNet()
     with torch.no_grad():  # non-trivial BN statistics, so eval mode differs from identity
         for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d | torch.nn.BatchNorm1d):
-                m.running_mean.uniform_(-0.5, 0.5)
-                m.running_var.uniform_(0.5, 2.0)
-    model = SGPRModel(net, coordinates="raw")
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.8, 1.25)
+    return net
+
+
+@pytest.mark.parametrize("order", ["forward", "reverse", "mean", "min", "max"])
+def test_score_matrix_equals_full_pairwise_forward(order: str) -> None:
+    check_against_full_forward(SGPRModel(random_net(5), coordinates="raw"), order)
+
+
+@pytest.mark.parametrize("order", ["forward", "mean"])
+def test_score_matrix_equals_full_pairwise_forward_authors_weights(
+    reference: tuple[SGPRModel, dict[int, Graph]], order: str
+) -> None:
+    check_against_full_forward(reference[0], order)
+
+
+def check_against_full_forward(model: SGPRModel, order: str) -> None:
+    rng = np.random.default_rng(5)
+    net = model.net
     sizes = [1, 5, 10, 37, 99, 100, 130]  # padding, exactly full and subsampled graphs
     queries = [random_graph(rng, k) for k in sizes]
     database = [random_graph(rng, k) for k in [3, 12, 64, 100, 2]]
@@ -137,9 +152,11 @@ def test_score_matrix_equals_full_pairwise_forward(order: str) -> None:
                 forward = net(*args).item()
                 backward = net(*args[2:], *args[:2]).item()
                 expected = {
-                    "query-first": forward,
+                    "forward": forward,
                     "mean": (forward + backward) / 2,
                     "max": max(forward, backward),
+                    "min": min(forward, backward),
+                    "reverse": backward,
                 }
                 assert s[i, j] == pytest.approx(expected[order], abs=1e-5)
     assert np.ptp(s) > 1e-3  # the check means something only if the scores differ
@@ -157,7 +174,7 @@ def test_score_matrix_block_size_does_not_change_scores() -> None:
 def test_score_matrix_rejects_bad_input() -> None:
     net = SGPRNet()
     with pytest.raises(ModelError):
-        score_matrix(net, np.zeros((2, 32)), np.zeros((2, 32)), order="min")  # type: ignore[arg-type]
+        score_matrix(net, np.zeros((2, 32)), np.zeros((2, 32)), order="median")  # type: ignore[arg-type]
     with pytest.raises(ModelError):
         score_matrix(net, np.zeros(32), np.zeros((2, 32)))
 

@@ -21,8 +21,8 @@ import torch
 from sgpr_logs.errors import ModelError
 from sgpr_logs.model.network import SGPRNet
 
-PairOrder = Literal["query-first", "mean", "max"]
-PAIR_ORDERS: tuple[str, ...] = ("query-first", "mean", "max")
+PairOrder = Literal["forward", "reverse", "mean", "min", "max"]
+PAIR_ORDERS: tuple[str, ...] = ("forward", "reverse", "mean", "min", "max")
 
 
 def _as_tensor(e: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -53,17 +53,29 @@ def score_block(net: SGPRNet, hq: torch.Tensor, hd: torch.Tensor) -> torch.Tenso
     return torch.sigmoid(out)
 
 
+def _ordered_block(net: SGPRNet, q: torch.Tensor, d: torch.Tensor, order: str) -> torch.Tensor:
+    if order == "forward":
+        return score_block(net, q, d)
+    r = score_block(net, d, q).T
+    if order == "reverse":
+        return r
+    s = score_block(net, q, d)
+    if order == "mean":
+        return (s + r) * 0.5
+    return torch.minimum(s, r) if order == "min" else torch.maximum(s, r)
+
+
 def score_matrix(
     net: SGPRNet,
     e_q: np.ndarray | torch.Tensor,
     e_d: np.ndarray | torch.Tensor,
     block: int = 1024,
-    order: PairOrder = "query-first",
+    order: PairOrder = "forward",
 ) -> np.ndarray:
     """(Nq, Nd) float32 scores of every query vector against every database vector.
 
-    order "query-first": S[i, j] = score(q_i, d_j) (the network is not symmetric);
-    "mean" / "max": combine score(q_i, d_j) and score(d_j, q_i).
+    order "forward": S[i, j] = score(q_i, d_j) (the network is not symmetric); "reverse":
+    score(d_j, q_i); "mean" / "min" / "max": the two combined.
     """
     if order not in PAIR_ORDERS:
         raise ModelError(f"unknown pair order {order!r}; expected one of {PAIR_ORDERS}")
@@ -79,10 +91,7 @@ def score_matrix(
                 q = hq[i : i + block]
                 for j in range(0, hd.shape[0], block):
                     d = hd[j : j + block]
-                    s = score_block(net, q, d)
-                    if order != "query-first":
-                        r = score_block(net, d, q).T
-                        s = (s + r) * 0.5 if order == "mean" else torch.maximum(s, r)
+                    s = _ordered_block(net, q, d, order)
                     out[i : i + block, j : j + block] = s.numpy()
     finally:
         net.train(was_training)

@@ -70,10 +70,10 @@ class SGPRModel:
     def score_matrix(
         self, e_q: np.ndarray, e_d: np.ndarray, block: int = 1024, order: str | None = None
     ) -> np.ndarray:
-        """(Nq, Nd) float32; "query-first" gives S[i, j] = score(q_i, d_j) exactly."""
+        """(Nq, Nd) float32; "forward" gives S[i, j] = score(q_i, d_j) exactly."""
         return score_matrix(self.net, e_q, e_d, block=block, order=order or self.pair_order)  # type: ignore[arg-type]
 
-    def score_graphs(self, a: Any, b: Any, order: str = "query-first") -> float:
-        """The score of one pair; "query-first" is the authors' score(a, b)."""
+    def score_graphs(self, a: Any, b: Any, order: str = "forward") -> float:
+        """The score of one pair; "forward" is the authors' score(a, b)."""
         e = self.embed_graphs([a, b])
         return float(self.score_matrix(e[:1], e[1:], order=order)[0, 0])
