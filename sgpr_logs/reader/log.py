@@ -1,0 +1,239 @@
+"""`open_log`: a log file with its topic roles, streaming scans and pose samples."""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from sgpr_logs.errors import LabelError, MessageDecodeError, SgprError, TopicError
+from sgpr_logs.reader.containers import Container, RawMessage, TopicInfo, open_container
+from sgpr_logs.reader.pointcloud2 import (
+    DEFAULT_LABEL_FIELD,
+    decode_label_cloud,
+    decode_pointcloud2,
+    header_stamp_ns,
+    point_count,
+)
+from sgpr_logs.reader.pose_messages import pose_samples
+from sgpr_logs.reader.topic_roles import TopicRoles, resolve_roles
+from sgpr_logs.records import PoseSample, Scan
+
+log = logging.getLogger(__name__)
+
+STAMP_SOURCES = ("header", "log")
+LABEL_WINDOW = 8  # clouds (or label clouds) held while waiting for their partner
+
+
+@dataclass(frozen=True)
+class ReadOptions:
+    """How to read a log; every field has a CLI flag of the same name (sgpr_logs.reader.options)."""
+
+    cloud_topic: str | None = None
+    label_topic: str | None = None
+    label_field: str = DEFAULT_LABEL_FIELD
+    pose_topic: str | None = None
+    gt_topic: str | None = None
+    pose_file: str | Path | None = None
+    gt_file: str | Path | None = None
+    stamp_source: str = "header"  # "header": message header stamps; "log": the log's receive times
+    pose_tolerance_s: float = 0.1  # a scan this far outside the pose range takes the end pose
+
+
+class Log:
+    """An open log. Iterate `scans()` (streamed, one cloud decoded at a time) or hand it to
+    `sgpr_logs.sync.posed_scans`."""
+
+    def __init__(self, container: Container, options: ReadOptions, strict: bool = True) -> None:
+        if options.stamp_source not in STAMP_SOURCES:
+            raise SgprError(
+                f"stamp source {options.stamp_source!r} is not one of {', '.join(STAMP_SOURCES)}",
+                option="--stamp-source",
+            )
+        self.container = container
+        self.options = options
+        self.path = container.path
+        self._roles: TopicRoles | None = None
+        self.role_error: TopicError | None = None
+        try:
+            self._roles = resolve_roles(container.topics(), options)
+        except TopicError as exc:
+            if strict or exc.topic is not None:  # a named topic that is wrong is always an error
+                raise TopicError(exc.message, path=self.path, topic=exc.topic, option=exc.option) from None
+            self.role_error = TopicError(exc.message, path=self.path, topic=exc.topic, option=exc.option)
+        self._first_cloud = None
+
+    # -- description -----------------------------------------------------------------------
+
+    @property
+    def roles(self) -> TopicRoles:
+        if self._roles is None:
+            assert self.role_error is not None
+            raise self.role_error
+        return self._roles
+
+    @property
+    def kind(self) -> str:
+        return self.container.kind
+
+    def topics(self) -> dict[str, TopicInfo]:
+        return self.container.topics()
+
+    def info(self):
+        """A LogInfo: container, duration, topics with counts and rates, chosen roles, cloud fields."""
+        from sgpr_logs.reader.log_info import build_info
+
+        return build_info(self)
+
+    def first_cloud(self):
+        """The first message of the cloud topic, decoded (its layout and frame), or None."""
+        if self._first_cloud is None:
+            for raw in self.container.messages([self.roles.cloud_topic]):
+                self._first_cloud = self.container.decode(raw)
+                break
+        return self._first_cloud
+
+    def cloud_frame(self) -> str | None:
+        msg = self.first_cloud()
+        return None if msg is None else str(msg.header.frame_id).lstrip("/")
+
+    # -- streams ---------------------------------------------------------------------------
+
+    def messages(self, topics: Iterable[str]) -> Iterator[tuple[RawMessage, object]]:
+        """Decoded messages of the given topics, file order."""
+        for raw in self.container.messages(topics):
+            yield raw, self.container.decode(raw)
+
+    def pose_samples(self, topics: Iterable[str]) -> Iterator[PoseSample]:
+        """Pose samples of pose / TF topics, stamped by the configured stamp source."""
+        use_log = self.options.stamp_source == "log"
+        types = self.topics()
+        for raw in self.container.messages(topics):
+            msgtype = raw.msgtype or types[raw.topic].msgtype
+            msg = self.container.decode(raw)
+            yield from pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log)
+
+    def _stamp(self, msg, raw: RawMessage) -> int:
+        if self.options.stamp_source == "log":
+            return raw.log_time_ns
+        stamp = header_stamp_ns(msg)
+        if stamp == 0:
+            if not getattr(self, "_warned_zero", False):
+                self._warned_zero = True
+                log.warning("%s: %s has zero header stamps; using log time", self.path, raw.topic)
+            return raw.log_time_ns
+        return stamp
+
+    def scans(self) -> Iterator[Scan]:
+        """Every cloud of the cloud topic, in log order, labels attached (field or label topic)."""
+        roles = self.roles
+        if roles.label_topic:
+            yield from self._scans_with_label_topic(roles)
+            return
+        require = roles.label_field != DEFAULT_LABEL_FIELD
+        for index, raw in enumerate(self.container.messages([roles.cloud_topic])):
+            msg = self.container.decode(raw)
+            scan = self._scan(raw, msg, index, require, None)
+            if scan is not None:
+                yield scan
+
+    def _scan(self, raw: RawMessage, msg, index: int, require_label: bool, labels) -> Scan | None:
+        try:
+            cloud = decode_pointcloud2(msg, self.roles.label_field, require_label, labels)
+        except (MessageDecodeError, LabelError) as exc:
+            if index == 0 or isinstance(exc, LabelError):
+                raise type(exc)(exc.message, path=self.path, topic=raw.topic, option=exc.option) from None
+            log.warning("%s: %s message %d skipped: %s", self.path, raw.topic, index, exc.message)
+            return None
+        if cloud.dropped:
+            log.debug("%s: cloud %d: dropped %d non-finite points", raw.topic, index, cloud.dropped)
+        return Scan(
+            stamp_ns=self._stamp(msg, raw),
+            frame_id=cloud.frame_id,
+            xyz=cloud.xyz,
+            labels=cloud.labels,
+            topic=raw.topic,
+            index=index,
+            log_time_ns=raw.log_time_ns,
+        )
+
+    def _scans_with_label_topic(self, roles: TopicRoles) -> Iterator[Scan]:
+        """Clouds paired with label clouds of the same header stamp, streamed with a small window."""
+        cloud_topic, label_topic = roles.cloud_topic, roles.label_topic
+        assert label_topic is not None
+        # Arrival-ordered clouds, each waiting for labels; label clouds waiting for their cloud.
+        clouds: OrderedDict[int, list] = OrderedDict()
+        labels: OrderedDict[int, object] = OrderedDict()
+        index = 0
+        unmatched = 0
+
+        def mismatch(stamp: int, why: str) -> LabelError:
+            return LabelError(
+                f"label topic {label_topic} does not match cloud topic {cloud_topic} "
+                f"at stamp {stamp} ns: {why}",
+                path=self.path,
+                option="--label-topic",
+            )
+
+        def attach(entry: list, label_msg) -> None:
+            msg = entry[1]
+            lab = decode_label_cloud(label_msg, roles.label_field)
+            if lab.shape[0] != point_count(msg):
+                raise mismatch(header_stamp_ns(msg), f"{lab.shape[0]} labels for {point_count(msg)} points")
+            entry[2] = lab
+
+        for raw in self.container.messages([cloud_topic, label_topic]):
+            msg = self.container.decode(raw)
+            stamp = header_stamp_ns(msg)
+            if raw.topic == cloud_topic:
+                entry = [raw, msg, None]
+                clouds[stamp] = entry
+                if stamp in labels:
+                    attach(entry, labels.pop(stamp))
+            else:
+                if stamp in clouds and clouds[stamp][2] is None:
+                    attach(clouds[stamp], msg)
+                else:
+                    labels[stamp] = msg
+            while clouds:
+                first_stamp, first = next(iter(clouds.items()))
+                if first[2] is None:
+                    if len(clouds) > LABEL_WINDOW or len(labels) > LABEL_WINDOW:
+                        raise mismatch(first_stamp, "no label cloud with this stamp")
+                    break
+                clouds.popitem(last=False)
+                scan = self._scan(first[0], first[1], index, False, first[2])
+                index += 1
+                if scan is not None:
+                    yield scan
+            while len(labels) > LABEL_WINDOW and not clouds:
+                labels.popitem(last=False)
+                unmatched += 1
+        if clouds:
+            first_stamp = next(iter(clouds))
+            raise mismatch(first_stamp, "no label cloud with this stamp")
+        if labels or unmatched:
+            log.warning(
+                "%s: %d label clouds on %s matched no cloud", self.path, len(labels) + unmatched, label_topic
+            )
+
+    def close(self) -> None:
+        closer = getattr(self.container, "close", None)
+        if closer is not None:
+            closer()
+
+    def __enter__(self) -> Log:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_log(path: str | Path, options: ReadOptions | None = None, *, strict: bool = True) -> Log:
+    """Open a log and choose its topic roles; raises LogReadError / TopicError.
+
+    With `strict=False` an ambiguous role is kept in `log.role_error` (for `sgpr-logs info`).
+    """
+    return Log(open_container(path), options or ReadOptions(), strict=strict)

@@ -1,0 +1,264 @@
+"""MCAP files (bare, or the storage of a ROS 2 bag folder) read as a stream.
+
+The stream reader never needs the summary at the end of the file, so a truncated or damaged
+file still gives every message before the damage; a warning says where reading stopped.
+Messages come in file order, which is log-time order for every common writer (ros2 bag record,
+rosbags, the mcap writers); one chunk at a time is held in memory.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from sgpr_logs.errors import LogReadError, MessageDecodeError
+from sgpr_logs.reader.containers import RawMessage, TopicInfo, normalize_msgtype
+
+log = logging.getLogger(__name__)
+
+_ENCODINGS = {"cdr": "cdr", "ros1": "ros1"}
+
+
+class McapContainer:
+    """One or more MCAP files read in order (a split ROS 2 bag has several)."""
+
+    def __init__(self, files: list[Path], *, kind: str, path: Path) -> None:
+        from mcap.exceptions import McapError
+        from mcap.stream_reader import StreamReader
+
+        self.files = list(files)
+        self.kind = kind
+        self.path = path
+        self._typestores: dict[str, object] = {}
+        self._known: dict[str, set[str]] = {"cdr": set(), "ros1": set()}
+        self._warned: set[Path] = set()
+        self._topics: dict[str, TopicInfo] | None = None
+        self._range: tuple[int | None, int | None] = (None, None)
+        for f in self.files:
+            try:
+                with f.open("rb") as fh:
+                    next(StreamReader(fh).records)
+            except (McapError, OSError, StopIteration, ValueError) as exc:
+                raise LogReadError(
+                    f"not a readable MCAP file ({exc or type(exc).__name__})", path=f
+                ) from None
+
+    # -- index -----------------------------------------------------------------------------
+
+    def _summary_topics(self, f: Path) -> tuple[dict[str, TopicInfo], int, int] | None:
+        """Topics and counts from the summary section, when the file has a complete one."""
+        from mcap.reader import SeekingReader
+
+        try:
+            with f.open("rb") as fh:
+                summary = SeekingReader(fh).get_summary()
+        except Exception:  # damaged tail: the counting pass below reads what is there
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        stats = summary.statistics
+        out: dict[str, TopicInfo] = {}
+        for cid, channel in summary.channels.items():
+            schema = summary.schemas.get(channel.schema_id)
+            msgtype = normalize_msgtype(schema.name) if schema else ""
+            count = stats.channel_message_counts.get(cid, 0)
+            prev = out.get(channel.topic)
+            first = stats.message_start_time if count else None
+            last = stats.message_end_time if count else None
+            if prev is not None:
+                count += prev.count
+            out[channel.topic] = TopicInfo(channel.topic, msgtype, count, first, last)
+        return out, stats.message_start_time, stats.message_end_time
+
+    def _counting_pass(self, f: Path) -> tuple[dict[str, TopicInfo], int | None, int | None]:
+        counts: dict[str, list] = {}
+        for raw in self._file_messages(f, None):
+            entry = counts.get(raw.topic)
+            if entry is None:
+                counts[raw.topic] = [raw.msgtype, 1, raw.log_time_ns, raw.log_time_ns]
+            else:
+                entry[1] += 1
+                entry[2] = min(entry[2], raw.log_time_ns)
+                entry[3] = max(entry[3], raw.log_time_ns)
+        out = {t: TopicInfo(t, e[0], e[1], e[2], e[3]) for t, e in counts.items()}
+        firsts = [e[2] for e in counts.values()]
+        lasts = [e[3] for e in counts.values()]
+        return out, (min(firsts) if firsts else None), (max(lasts) if lasts else None)
+
+    def _index(self) -> None:
+        topics: dict[str, TopicInfo] = {}
+        start: int | None = None
+        end: int | None = None
+        for f in self.files:
+            found = self._summary_topics(f)
+            if found is None:
+                found = self._counting_pass(f)
+            file_topics, s, e = found
+            for name, info in file_topics.items():
+                prev = topics.get(name)
+                if prev is None:
+                    topics[name] = info
+                else:
+                    firsts = [x for x in (prev.first_ns, info.first_ns) if x is not None]
+                    lasts = [x for x in (prev.last_ns, info.last_ns) if x is not None]
+                    topics[name] = TopicInfo(
+                        name,
+                        prev.msgtype or info.msgtype,
+                        prev.count + info.count,
+                        min(firsts) if firsts else None,
+                        max(lasts) if lasts else None,
+                    )
+            if s is not None:
+                start = s if start is None else min(start, s)
+            if e is not None:
+                end = e if end is None else max(end, e)
+        self._topics = dict(sorted(topics.items()))
+        self._range = (start, end)
+
+    def topics(self) -> dict[str, TopicInfo]:
+        if self._topics is None:
+            self._index()
+        assert self._topics is not None
+        return self._topics
+
+    def time_range(self) -> tuple[int | None, int | None]:
+        if self._topics is None:
+            self._index()
+        return self._range
+
+    # -- messages --------------------------------------------------------------------------
+
+    def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
+        wanted = set(topics)
+        for f in self.files:
+            yield from self._file_messages(f, wanted)
+
+    def _file_messages(self, f: Path, wanted: set[str] | None) -> Iterator[RawMessage]:
+        from mcap.records import Channel, DataEnd, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        size = f.stat().st_size
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, tuple[Channel, str, str]] = {}
+        seen_data_end = False
+        with f.open("rb") as fh:
+            records = StreamReader(fh, record_size_limit=1 << 32).records
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    return
+                except (
+                    Exception
+                ) as exc:  # any damage (short read, bad length, bad zstd frame) ends the stream
+                    self._warn_damage(f, fh.tell(), size, exc, seen_data_end)
+                    return
+                if isinstance(record, Message):
+                    entry = channels.get(record.channel_id)
+                    if entry is None:
+                        continue
+                    channel, msgtype, encoding = entry
+                    if wanted is not None and channel.topic not in wanted:
+                        continue
+                    yield RawMessage(channel.topic, msgtype, record.log_time, record.data, encoding)
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    schema = schemas.get(record.schema_id)
+                    msgtype = normalize_msgtype(schema.name) if schema else ""
+                    encoding = _ENCODINGS.get(record.message_encoding, record.message_encoding)
+                    channels[record.id] = (record, msgtype, encoding)
+                    if schema is not None and encoding in self._known:
+                        self._register(schema, msgtype, encoding)
+                elif isinstance(record, DataEnd):
+                    seen_data_end = True
+
+    def _warn_damage(self, f: Path, pos: int, size: int, exc: Exception, complete: bool) -> None:
+        if f in self._warned:
+            return
+        self._warned.add(f)
+        what = type(exc).__name__ if not str(exc) else f"{type(exc).__name__}: {exc}"
+        if complete:
+            log.warning(
+                "%s: damaged summary section at byte %d of %d (%s); all messages were read",
+                f,
+                pos,
+                size,
+                what,
+            )
+        else:
+            log.warning(
+                "%s: damaged or truncated at about byte %d of %d (%s); read the messages before it",
+                f,
+                pos,
+                size,
+                what,
+            )
+
+    # -- decoding --------------------------------------------------------------------------
+
+    def _store(self, encoding: str):
+        store = self._typestores.get(encoding)
+        if store is None:
+            from rosbags.typesys import Stores, get_typestore
+
+            store = get_typestore(Stores.EMPTY)
+            self._typestores[encoding] = store
+        return store
+
+    def _register(self, schema, msgtype: str, encoding: str) -> None:
+        """Add the types a schema defines; an empty schema falls back to the default ROS types."""
+        if msgtype in self._known[encoding]:
+            return
+        from rosbags.typesys import (
+            Stores,
+            TypesysError,
+            get_types_from_idl,
+            get_types_from_msg,
+            get_typestore,
+        )
+
+        store = self._store(encoding)
+        text = bytes(schema.data).decode("utf-8", errors="replace")
+        try:
+            if not text.strip():
+                default = get_typestore(Stores.ROS2_HUMBLE if encoding == "cdr" else Stores.ROS1_NOETIC)
+                types = dict(default.fielddefs)
+            elif schema.encoding == "ros2idl":
+                types = {}
+                sep = "=" * 80 + "\n"
+                for part in text.split(sep):
+                    if part.startswith("IDL: "):
+                        part = part.split("\n", 1)[1]
+                    if part.strip():
+                        types.update(get_types_from_idl(part))
+            else:
+                types = get_types_from_msg(text, msgtype)
+            new = {k: v for k, v in types.items() if k not in store.fielddefs}
+            if new:
+                store.register(new)
+        except (TypesysError, ValueError, KeyError) as exc:
+            log.warning("%s: cannot parse the schema of %s (%s)", self.path, msgtype, exc)
+        self._known[encoding].add(msgtype)
+
+    def decode(self, raw: RawMessage) -> object:
+        from rosbags.serde import SerdeError
+
+        if raw.encoding not in self._known:
+            raise MessageDecodeError(
+                f"message encoding {raw.encoding!r} is not supported (cdr or ros1 only)",
+                path=self.path,
+                topic=raw.topic,
+            )
+        store = self._store(raw.encoding)
+        if raw.msgtype not in store.fielddefs:
+            raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
+        try:
+            if raw.encoding == "cdr":
+                return store.deserialize_cdr(raw.data, raw.msgtype)
+            return store.deserialize_ros1(raw.data, raw.msgtype)
+        except (SerdeError, ValueError, IndexError) as exc:
+            raise MessageDecodeError(
+                f"cannot decode {raw.msgtype}: {exc}", path=self.path, topic=raw.topic
+            ) from None

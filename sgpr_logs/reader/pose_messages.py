@@ -1,0 +1,86 @@
+"""Pose samples from nav_msgs/Odometry, geometry_msgs/PoseStamped,
+PoseWithCovarianceStamped and tf2_msgs/TFMessage messages."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sgpr_logs.records import PoseSample
+
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
+TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+POSE_TYPES = (ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED, TRANSFORM_STAMPED)
+TF_TOPICS = ("/tf", "/tf_static")
+
+
+def frame_name(frame_id: str) -> str:
+    """ROS 1 frames may carry a leading slash; `/base_link` and `base_link` are one frame."""
+    return str(frame_id).strip().lstrip("/")
+
+
+def _stamp_ns(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _sample(stamp_ns: int, parent: str, child: str, t, q, topic: str, is_static: bool) -> PoseSample | None:
+    translation = np.array([t.x, t.y, t.z], dtype=np.float64)
+    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    norm = float(np.linalg.norm(quat))
+    if not np.isfinite(norm) or norm < 1e-9 or not np.isfinite(translation).all():
+        return None
+    return PoseSample(
+        stamp_ns, frame_name(parent), frame_name(child), translation, quat / norm, topic, is_static
+    )
+
+
+def pose_samples(msg, msgtype: str, topic: str, log_time_ns: int, use_log_time: bool) -> list[PoseSample]:
+    """The samples one message carries (a TFMessage may carry many); invalid ones are skipped.
+
+    PoseStamped and PoseWithCovarianceStamped name no child frame: child is "".
+    """
+    out: list[PoseSample | None] = []
+    if msgtype == TF_MESSAGE:
+        static = topic.rstrip("/").endswith("tf_static")
+        for tr in msg.transforms:
+            stamp = log_time_ns if use_log_time else _stamp_ns(tr.header)
+            out.append(
+                _sample(
+                    stamp,
+                    tr.header.frame_id,
+                    tr.child_frame_id,
+                    tr.transform.translation,
+                    tr.transform.rotation,
+                    topic,
+                    static,
+                )
+            )
+    else:
+        stamp = log_time_ns if use_log_time else _stamp_ns(msg.header)
+        parent = msg.header.frame_id
+        if msgtype == ODOMETRY:
+            pose, child = msg.pose.pose, msg.child_frame_id
+        elif msgtype == POSE_COV_STAMPED:
+            pose, child = msg.pose.pose, ""
+        elif msgtype == POSE_STAMPED:
+            pose, child = msg.pose, ""
+        elif msgtype == TRANSFORM_STAMPED:
+            out.append(
+                _sample(
+                    stamp,
+                    parent,
+                    msg.child_frame_id,
+                    msg.transform.translation,
+                    msg.transform.rotation,
+                    topic,
+                    False,
+                )
+            )
+            return [s for s in out if s is not None]
+        else:
+            return []
+        out.append(_sample(stamp, parent, child, pose.position, pose.orientation, topic, False))
+    return [s for s in out if s is not None]

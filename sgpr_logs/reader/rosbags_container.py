@@ -1,0 +1,91 @@
+"""ROS 1 `.bag` files and ROS 2 sqlite3 bag folders, read with rosbags' AnyReader.
+
+Bags without embedded message definitions (old ROS 2 bags) are decoded with the default
+ROS 2 Humble type store.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from sgpr_logs.errors import LogReadError, MessageDecodeError
+from sgpr_logs.reader.containers import RawMessage, TopicInfo
+
+log = logging.getLogger(__name__)
+
+
+class RosbagsContainer:
+    """A rosbags-readable bag, opened once and kept open while the log is used."""
+
+    def __init__(self, path: Path, *, kind: str) -> None:
+        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.typesys import Stores, get_typestore
+
+        self.path = path
+        self.kind = kind
+        self._reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        try:
+            self._reader.open()
+        except (AnyReaderError, OSError, ValueError, KeyError) as exc:
+            raise LogReadError(f"cannot open the bag ({exc})", path=path) from None
+        except Exception as exc:  # sqlite3 and struct errors of a damaged file
+            raise LogReadError(f"cannot open the bag ({type(exc).__name__}: {exc})", path=path) from None
+        self._encoding = "cdr" if self._reader.is2 else "ros1"
+        self._warned = False
+
+    def topics(self) -> dict[str, TopicInfo]:
+        out: dict[str, TopicInfo] = {}
+        for name, info in self._reader.topics.items():
+            msgtype = info.msgtype or ""
+            out[name] = TopicInfo(name, msgtype, int(info.msgcount), *self._topic_span(info.connections))
+        return dict(sorted(out.items()))
+
+    def _topic_span(self, connections) -> tuple[int | None, int | None]:
+        # rosbags keeps no per-topic time range; the bag's own range is close enough for rates.
+        return self.time_range()
+
+    def time_range(self) -> tuple[int | None, int | None]:
+        if self._reader.message_count == 0:
+            return (None, None)
+        return (self._reader.start_time, self._reader.end_time)
+
+    def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
+        wanted = set(topics)
+        conns = [c for c in self._reader.connections if c.topic in wanted]
+        if not conns:
+            return
+        it = self._reader.messages(connections=conns)
+        while True:
+            try:
+                conn, stamp, data = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:  # a damaged chunk or index ends the stream, with a warning
+                if not self._warned:
+                    self._warned = True
+                    log.warning(
+                        "%s: damaged bag (%s: %s); read the messages before it",
+                        self.path,
+                        type(exc).__name__,
+                        exc,
+                    )
+                return
+            yield RawMessage(conn.topic, conn.msgtype, int(stamp), data, self._encoding)
+
+    def decode(self, raw: RawMessage) -> object:
+        from rosbags.highlevel import AnyReaderError
+
+        if raw.msgtype not in self._reader.typestore.fielddefs:
+            raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
+        try:
+            return self._reader.deserialize(raw.data, raw.msgtype)
+        except (AnyReaderError, ValueError, IndexError) as exc:
+            raise MessageDecodeError(
+                f"cannot decode {raw.msgtype}: {exc}", path=self.path, topic=raw.topic
+            ) from None
+
+    def close(self) -> None:
+        if self._reader.stack is not None:
+            self._reader.close()

@@ -1,0 +1,132 @@
+"""posed_scans on a simulator-like log: pose = T_odom_base(t) @ T_base_lidar, gt from map."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from reader_log_fixtures import (
+    FORMATS,
+    ODOM,
+    T_BASE_LIDAR,
+    TFM,
+    Msg,
+    base_pose,
+    odom_msg,
+    sim_messages,
+    suffix,
+    tf_msg,
+    write_log,
+)
+
+from sgpr_logs.errors import PoseError
+from sgpr_logs.reader import ReadOptions, open_log
+from sgpr_logs.sync import PoseTrack, TfTree, posed_scans
+
+T0 = 1_700_000_000_000_000_000
+
+
+def _expected(stamp_ns: int, drift: float) -> np.ndarray:
+    return base_pose((stamp_ns - T0) * 1e-9, drift=drift) @ T_BASE_LIDAR
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_sim_log_pose_and_gt_of_the_lidar(tmp_path, fmt):
+    path = write_log(tmp_path / f"sim{suffix(fmt)}", fmt, sim_messages(n_scans=4))
+    with open_log(path) as log:
+        assert log.roles.pose_topic == "/odom"
+        assert log.roles.gt_topic == "/ground_truth/odom"
+        out = list(posed_scans(log))
+    assert len(out) == 4
+    for ps in out:
+        # Odometry sampled every 20 ms along a 20 m circle: linear interpolation is within 0.1 mm.
+        np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
+        np.testing.assert_allclose(ps.gt_pose, _expected(ps.scan.stamp_ns, 0.0), atol=2e-4)
+        assert ps.extras == {"fixed_frame": "odom", "gt_frame": "map"}
+        assert ps.scan.frame_id == "lidar"
+        assert ps.scan.labels is not None and ps.scan.labels.shape == (200,)
+    # The extrinsic matters: without it the pose would be off by the 1.8 m mount height.
+    assert abs(out[0].pose[2, 3] - 1.8) < 1e-6
+
+
+def test_tf_role_resolves_chain_to_the_root(tmp_path):
+    msgs = [m for m in sim_messages(n_scans=3) if m.topic not in ("/odom", "/ground_truth/odom")]
+    # map -> odom on /tf as well: the root of the lidar's tree is then map.
+    T_map_odom = np.eye(4)
+    T_map_odom[:3, 3] = [100.0, -5.0, 0.0]
+    msgs.append(Msg("/tf_static", TFM, T0 + 10, tf_msg([(T0, "map", "odom", T_map_odom)])))
+    path = write_log(tmp_path / "tf.mcap", "mcap", msgs)
+    with open_log(path) as log:
+        assert log.roles.pose_source == "tf"
+        out = list(posed_scans(log))
+    assert len(out) == 3
+    for ps in out:
+        np.testing.assert_allclose(ps.pose, T_map_odom @ _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
+        assert ps.extras["fixed_frame"] == "map"
+        assert ps.gt_pose is None
+
+
+def test_scan_outside_pose_range_is_skipped_with_warning(tmp_path, caplog):
+    msgs = sim_messages(n_scans=3)
+    # Odometry stops 150 ms after the start: later scans have no pose.
+    msgs = [m for m in msgs if m.topic != "/odom" or m.log_time_ns < T0 + 150_000_000]
+    path = write_log(tmp_path / "short.mcap", "mcap", msgs)
+    with caplog.at_level(logging.WARNING), open_log(path, ReadOptions(pose_tolerance_s=0.01)) as log:
+        out = list(posed_scans(log))
+    assert [ps.scan.index for ps in out] == [0]
+    assert "outside" in caplog.text and "not extrapolated" in caplog.text
+
+
+def test_pose_track_interpolates_with_slerp_and_clamps_within_tolerance():
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_euler("z", [[0], [90]], degrees=True).as_quat()
+    tr = PoseTrack("a", "b", np.array([0, 1_000]), np.array([[0, 0, 0], [2, 0, 0]], float), q)
+    mid = tr.at(500, tolerance_ns=0)
+    np.testing.assert_allclose(mid[:3, 3], [1, 0, 0])
+    np.testing.assert_allclose(Rotation.from_matrix(mid[:3, :3]).as_euler("xyz", degrees=True), [0, 0, 45])
+    assert tr.at(1_050, tolerance_ns=100) is not None
+    assert tr.at(1_200, tolerance_ns=100) is None
+    assert tr.at(-200, tolerance_ns=100) is None
+
+
+def test_tf_tree_between_branches_and_unconnected_frames():
+    def track(parent, child, x):
+        return PoseTrack(
+            parent,
+            child,
+            np.array([0]),
+            np.array([[x, 0, 0]], float),
+            np.array([[0, 0, 0, 1.0]]),
+            static=True,
+        )
+
+    tree = TfTree([track("base", "lidar", 1.0), track("base", "imu", -2.0), track("odom", "base", 10.0)])
+    assert tree.root_of("lidar") == "odom"
+    np.testing.assert_allclose(tree.transform("imu", "lidar", 0, 0)[:3, 3], [3.0, 0, 0])
+    np.testing.assert_allclose(tree.transform("odom", "lidar", 0, 0)[:3, 3], [11.0, 0, 0])
+    tree2 = TfTree([track("base", "lidar", 1.0), track("world", "other", 1.0)])
+    with pytest.raises(PoseError):
+        tree2.transform("world", "lidar", 0, 0)
+
+
+def test_no_pose_source_is_pose_error(tmp_path):
+    msgs = [m for m in sim_messages(n_scans=2) if m.topic == "/lidar/points"]
+    path = write_log(tmp_path / "clouds.mcap", "mcap", msgs)
+    with open_log(path) as log, pytest.raises(PoseError, match="--pose-topic"):
+        list(posed_scans(log))
+
+
+def test_odometry_child_not_linked_to_cloud_frame_warns_and_uses_identity(tmp_path, caplog):
+    msgs = [m for m in sim_messages(n_scans=2) if m.topic in ("/lidar/points",)]
+    msgs += [
+        Msg("/odom", ODOM, T0 + k * 50_000_000, odom_msg(T0 + k * 50_000_000, "odom", "base", np.eye(4)))
+        for k in range(10)
+    ]
+    path = write_log(tmp_path / "noext.mcap", "mcap", msgs)
+    with caplog.at_level(logging.WARNING), open_log(path) as log:
+        out = list(posed_scans(log))
+    assert len(out) == 2
+    np.testing.assert_allclose(out[0].pose, np.eye(4))
+    assert "does not link" in caplog.text
