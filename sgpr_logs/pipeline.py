@@ -1,0 +1,780 @@
+"""`detect()`: read -> posed scans -> keyframes -> graphs -> embeddings -> scores -> candidates ->
+geometric check -> outputs -> evaluation.
+
+Streaming with bounded memory: a cloud lives only until its keyframe's graph is built; per keyframe
+only its graph (at most 100 nodes), its 32-d embedding, pose and stamp are kept, and pairs are
+scored in blocks of query rows, so memory grows with the number of keyframes times the block size,
+never with the points.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import platform
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+from sgpr_logs.config import DetectConfig, field_names, load_config
+from sgpr_logs.detector import (
+    STATUS_ACCEPTED,
+    Matches,
+    decide,
+    eligible_mask,
+    iter_blocks,
+    select_candidates,
+    top_k_block,
+    travelled_distance,
+)
+from sgpr_logs.errors import ConfigError, LabelError, PoseError, SgprError
+from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, KEYFRAME_COLUMNS
+
+log = logging.getLogger(__name__)
+
+EMBED_BATCH = 256
+STAGES = ("read", "keyframes", "graphs", "embed", "score", "geometry", "write", "evaluate")
+
+
+class Progress(Protocol):
+    """What the pipeline reports while it works (the CLI draws rich bars; the default is silent)."""
+
+    def start(self, stage: str, total: int | None = None) -> None: ...
+    def advance(self, stage: str, n: int = 1) -> None: ...
+    def finish(self, stage: str) -> None: ...
+
+
+class NoProgress:
+    def start(self, stage: str, total: int | None = None) -> None:
+        pass
+
+    def advance(self, stage: str, n: int = 1) -> None:
+        pass
+
+    def finish(self, stage: str) -> None:
+        pass
+
+
+# -- the stages of other modules, replaceable for tests -----------------------------------------
+
+
+def _real_open_log(path: Path, read: dict[str, Any]):
+    from sgpr_logs.reader import ReadOptions, open_log
+
+    return open_log(path, ReadOptions(**read))
+
+
+def _real_posed_scans(log_) -> Iterator[Any]:
+    from sgpr_logs.sync import posed_scans
+
+    return posed_scans(log_)
+
+
+def _real_keyframer(cfg: DetectConfig) -> Callable[[Any], bool]:
+    """A predicate over posed scans: True for the scans that become keyframes."""
+    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+
+    names = {f.name for f in dataclasses.fields(KeyframeConfig)}
+    wanted = {
+        "distance_m": cfg.keyframe_distance_m,
+        "angle_deg": cfg.keyframe_angle_deg,
+        "time_s": cfg.keyframe_time_s,
+    }
+    kwargs = {k: v for k, v in wanted.items() if v is not None and k in names}
+    keyframer = Keyframer(KeyframeConfig(**kwargs))
+    return lambda ps: bool(keyframer.accept(ps.scan.stamp_ns, ps.pose))
+
+
+def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
+    from sgpr_logs.semantic_graph import GraphConfig, build_graph
+
+    gcfg = GraphConfig()
+    return lambda xyz, labels: build_graph(xyz, labels, gcfg)
+
+
+def _real_load_model(cfg: DetectConfig):
+    from sgpr_logs.model import SGPRModel
+
+    return SGPRModel.load(cfg.weights)
+
+
+@dataclass
+class Stages:
+    """The other modules' entry points the pipeline calls (tests pass small fakes)."""
+
+    open_log: Callable[[Path, dict[str, Any]], Any] = _real_open_log
+    posed_scans: Callable[[Any], Iterator[Any]] = _real_posed_scans
+    keyframer: Callable[[DetectConfig], Callable[[Any], bool]] = _real_keyframer
+    build_graph: Callable[[DetectConfig], Callable[[np.ndarray, np.ndarray], Any]] = _real_build_graph
+    load_model: Callable[[DetectConfig], Any] = _real_load_model
+
+
+# -- results ------------------------------------------------------------------------------------
+
+
+@dataclass
+class Keyframes:
+    """What is kept per keyframe: never the cloud."""
+
+    stamps_ns: list[int] = field(default_factory=list)
+    scan_index: list[int] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)
+    gt_poses: list[np.ndarray | None] = field(default_factory=list)
+    graphs: list[Any] = field(default_factory=list)
+    points: list[int] = field(default_factory=list)
+    embeddings: list[np.ndarray] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @property
+    def has_gt(self) -> bool:
+        return len(self) > 0 and all(g is not None for g in self.gt_poses)
+
+    def frame(self) -> pd.DataFrame:
+        poses = np.asarray(self.poses).reshape(-1, 4, 4)
+        df = pd.DataFrame(
+            {
+                "index": np.arange(len(self), dtype=np.int64),
+                "stamp_ns": np.asarray(self.stamps_ns, dtype=np.int64),
+                "scan_index": np.asarray(self.scan_index, dtype=np.int64),
+            }
+        )
+        for name, value in zip(KEYFRAME_COLUMNS[3:10], _pose_columns(poses), strict=True):
+            df[name] = value
+        df["nodes"] = np.asarray([len(g.classes) for g in self.graphs], dtype=np.int64)
+        df["points"] = np.asarray(self.points, dtype=np.int64)
+        if self.has_gt:
+            for name, value in zip(GT_COLUMNS, _pose_columns(np.asarray(self.gt_poses)), strict=True):
+                df[name] = value
+        return df
+
+
+def _pose_columns(poses: np.ndarray) -> list[np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    if len(poses) == 0:
+        return [np.zeros(0)] * 7
+    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    return [poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3], q[:, 0], q[:, 1], q[:, 2], q[:, 3]]
+
+
+def _pose_matrices(df: pd.DataFrame, prefix: str = "") -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.tile(np.eye(4), (len(df), 1, 1))
+    if len(df):
+        T[:, :3, :3] = Rotation.from_quat(df[[f"{prefix}q{c}" for c in "xyzw"]].to_numpy(float)).as_matrix()
+        T[:, :3, 3] = df[[f"{prefix}{c}" for c in "xyz"]].to_numpy(float)
+    return T
+
+
+@dataclass
+class DetectionResult:
+    candidates: pd.DataFrame
+    keyframes: pd.DataFrame
+    summary: dict
+    output_dir: Path | None
+    files: list[Path]
+    evaluation: dict | None
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+
+    @contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t0
+
+
+# -- configuration --------------------------------------------------------------------------------
+
+
+def resolve_config(
+    config: DetectConfig | str | Path | dict | None, overrides: dict[str, Any]
+) -> DetectConfig:
+    """A DetectConfig from a config object / file / mapping plus keyword overrides.
+
+    Overrides named like a DetectConfig field set it; any other name is taken as a reader option
+    (`cloud_topic`, `gt_file`, ...) and goes into `read`.
+    """
+    from sgpr_logs.config import config_from_mapping, reader_option_names
+
+    if config is None:
+        cfg = DetectConfig()
+    elif isinstance(config, DetectConfig):
+        cfg = config
+    elif isinstance(config, dict):
+        cfg = config_from_mapping(config)
+    else:
+        cfg = load_config(config)
+    names = field_names()
+    direct = {k: v for k, v in overrides.items() if k in names and k != "read"}
+    read = {k: v for k, v in overrides.items() if k not in names}
+    allowed = reader_option_names()
+    if allowed is not None:
+        for key in read:
+            if key not in allowed:
+                raise ConfigError(
+                    f"unknown option {key!r}",
+                    option=f"a DetectConfig field or one of: {', '.join(sorted(allowed))}",
+                )
+    if "read" in overrides:
+        read = {**overrides["read"], **read}
+    cfg = cfg.replace(**direct) if direct else cfg
+    if read:
+        cfg = cfg.replace(read={**cfg.read, **{k: v for k, v in read.items() if v is not None}})
+    return cfg
+
+
+def default_output_dir(path: Path) -> Path:
+    """`<log stem>.sgpr/` beside the log (for a bag folder, beside the folder)."""
+    path = Path(path)
+    return path.parent / f"{path.stem if path.is_file() else path.name}.sgpr"
+
+
+def input_mcap_path(path: Path) -> Path:
+    """The MCAP file `--with-input` copies: the log itself, or the single .mcap of a ROS 2 bag folder."""
+    path = Path(path)
+    if path.is_file() and path.suffix.lower() == ".mcap":
+        return path
+    if path.is_dir():
+        found = sorted(path.glob("*.mcap"))
+        if len(found) == 1:
+            return found[0]
+    raise ConfigError(
+        "--with-input copies MCAP logs only; this log is not one MCAP file "
+        "(convert it first, e.g. `rosbags-convert`, or drop the option)",
+        path=path,
+        option="--with-input",
+    )
+
+
+# -- stages ---------------------------------------------------------------------------------------
+
+
+def _collect_keyframes(
+    path: Path, cfg: DetectConfig, stages: Stages, model, timer: _Timer, progress: Progress
+) -> tuple[Keyframes, str, str]:
+    """Stream the log once; keep graph, embedding, pose and stamp per keyframe."""
+    with timer("read"):
+        the_log = stages.open_log(path, cfg.read)
+    total = _scan_count(the_log)
+    cloud_topic = _role(the_log, "cloud_topic") or "the cloud topic"
+    fixed_frame = "map"
+    is_kf = stages.keyframer(cfg)
+    graph_of = stages.build_graph(cfg)
+    kfs = Keyframes()
+    pending: list[Any] = []
+
+    def flush() -> None:
+        if pending:
+            with timer("embed"):
+                kfs.embeddings.append(np.asarray(model.embed_graphs(pending), dtype=np.float32))
+            pending.clear()
+
+    progress.start("read", total)
+    scans = iter(stages.posed_scans(the_log))
+    n_scans = 0
+    try:
+        while True:
+            with timer("read"):
+                ps = next(scans, None)
+            if ps is None:
+                break
+            n_scans += 1
+            progress.advance("read")
+            if n_scans == 1:
+                fixed_frame = str(ps.extras.get("fixed_frame") or _role(the_log, "fixed_frame") or "map")
+            with timer("keyframes"):
+                keep = is_kf(ps)
+            if not keep:
+                continue
+            scan = ps.scan
+            if scan.labels is None:
+                raise LabelError(
+                    "the clouds carry no per-point labels",
+                    path=path,
+                    topic=scan.topic or cloud_topic,
+                    option="--label-field or --label-topic",
+                )
+            with timer("graphs"):
+                graph = graph_of(scan.xyz, scan.labels)
+            kfs.stamps_ns.append(int(scan.stamp_ns))
+            kfs.scan_index.append(int(scan.index))
+            kfs.poses.append(np.asarray(ps.pose, dtype=np.float64))
+            kfs.gt_poses.append(None if ps.gt_pose is None else np.asarray(ps.gt_pose, dtype=np.float64))
+            kfs.graphs.append(graph)
+            kfs.points.append(int(scan.num_points))
+            pending.append(graph)
+            if len(pending) >= EMBED_BATCH:
+                flush()
+        flush()
+    finally:
+        progress.finish("read")
+        close = getattr(the_log, "close", None)
+        if close is not None:
+            close()
+    if n_scans == 0:
+        raise PoseError(
+            "no scan could be given a pose",
+            path=path,
+            topic=cloud_topic,
+            option="--pose-topic or --pose-file",
+        )
+    return kfs, fixed_frame, cloud_topic
+
+
+def _scan_count(the_log) -> int | None:
+    try:
+        topics = the_log.topics()
+        return int(topics[the_log.roles.cloud_topic].count)
+    except Exception:  # a fake or an unindexed log: no total, the bar just counts
+        return None
+
+
+def _role(the_log, name: str) -> str | None:
+    try:
+        return getattr(the_log.roles, name, None)
+    except Exception:
+        return None
+
+
+def score_blocks(
+    model, embeddings: np.ndarray, stamps_ns: np.ndarray, min_gap_s: float, block: int, order: str | None
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(rows, cols, S) per block of queries against the earlier keyframes at least `min_gap_s` older."""
+    n = len(embeddings)
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    for q0, q1 in iter_blocks(n, block):
+        c1 = int(np.searchsorted(stamps, stamps[q1 - 1] - int(min_gap_s * 1e9), side="right"))
+        c1 = min(c1, q1)
+        rows, cols = np.arange(q0, q1), np.arange(c1)
+        if c1 == 0:
+            continue
+        kwargs = {} if order is None else {"order": order}
+        S = np.asarray(model.score_matrix(embeddings[q0:q1], embeddings[:c1], **kwargs), dtype=np.float32)
+        yield rows, cols, S
+
+
+def _search(
+    model,
+    E: np.ndarray,
+    stamps: np.ndarray,
+    travelled: np.ndarray,
+    cfg: DetectConfig,
+    pairs=None,
+    progress: Progress | None = None,
+) -> Matches:
+    """Top-k per query over all blocks; feeds the pair-protocol accumulator on the way."""
+    progress = progress or NoProgress()
+    gap = cfg.time_window_s if pairs is None else min(cfg.time_window_s, cfg.pair_time_gap_s)
+    parts = []
+    progress.start("score", len(E))
+    for rows, cols, S in score_blocks(model, E, stamps, gap, cfg.block_size, cfg.score_order):
+        mask = eligible_mask(rows, cols, stamps, travelled, cfg.time_window_s, cfg.distance_window_m)
+        parts.append(top_k_block(rows, cols, S, mask, cfg.top_k))
+        if pairs is not None:
+            pairs.add_block(rows, cols, S)
+        progress.advance("score", len(rows))
+    progress.finish("score")
+    return Matches.concat(parts)
+
+
+def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progress):
+    from sgpr_logs.geometry_check import estimate_relative_pose
+
+    n = len(rows.query)
+    ok = np.zeros(n, dtype=bool)
+    pose = np.full((n, 7), np.nan)
+    inliers = np.full(n, -1, dtype=np.int64)
+    residual = np.full(n, np.nan)
+    todo = np.flatnonzero(rows.score >= cfg.threshold)
+    if not cfg.geometry_check:
+        return None, pose, inliers, residual
+    from scipy.spatial.transform import Rotation
+
+    progress.start("geometry", len(todo))
+    for i in todo:
+        q, m = int(rows.query[i]), int(rows.match[i])
+        r = estimate_relative_pose(
+            kfs.graphs[q],
+            kfs.graphs[m],
+            mode=cfg.geometry_mode,
+            inlier_m=cfg.geometry_inlier_m,
+            iterations=cfg.geometry_iterations,
+            min_inliers=cfg.geometry_min_inliers,
+            seed=(cfg.seed, q, m),
+        )
+        ok[i] = r.ok
+        inliers[i] = r.inliers
+        if np.isfinite(r.T_query_match).all():
+            quat = Rotation.from_matrix(r.T_query_match[:3, :3]).as_quat()
+            quat = -quat if quat[3] < 0 else quat
+            pose[i] = np.r_[r.T_query_match[:3, 3], quat]
+            residual[i] = r.residual
+        progress.advance("geometry")
+    progress.finish("geometry")
+    return ok, pose, inliers, residual
+
+
+def _candidate_frame(
+    table, stamps: np.ndarray, pose: np.ndarray, inliers: np.ndarray, residual: np.ndarray
+) -> pd.DataFrame:
+    df = pd.DataFrame(
+        {
+            "query_index": table.query.astype(np.int64),
+            "query_stamp_ns": stamps[table.query].astype(np.int64),
+            "match_index": table.match.astype(np.int64),
+            "match_stamp_ns": stamps[table.match].astype(np.int64),
+            "score": table.score.astype(np.float64),
+            "accepted": table.status == STATUS_ACCEPTED,
+        }
+    )
+    for k, name in enumerate(("x", "y", "z", "qx", "qy", "qz", "qw")):
+        df[name] = pose[:, k]
+    df["inliers"] = pd.array(np.where(inliers >= 0, inliers, 0), dtype="Int64")
+    df.loc[inliers < 0, "inliers"] = pd.NA
+    df["residual"] = residual
+    df["rank"] = table.rank.astype(np.int64)
+    df["status"] = table.status.astype(str)
+    return df[CANDIDATE_COLUMNS]
+
+
+def versions() -> dict[str, str]:
+    import mcap
+
+    from sgpr_logs import __version__
+
+    out = {
+        "sgpr-logs": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "pandas": pd.__version__,
+        "mcap": getattr(mcap, "__version__", ""),
+    }
+    try:
+        import torch
+
+        out["torch"] = torch.__version__
+    except ImportError:
+        pass
+    return out
+
+
+def run_detection(
+    path: str | Path,
+    config: DetectConfig | str | Path | dict | None = None,
+    output_dir: str | Path | None = None,
+    *,
+    write: bool = True,
+    progress: Progress | None = None,
+    stages: Stages | None = None,
+    **overrides: Any,
+) -> DetectionResult:
+    """The whole run; `detect` returns only its candidate table."""
+    from sgpr_logs.config import dump_config
+    from sgpr_logs.evaluation import PairAccumulator, Window, evaluate
+
+    path = Path(path)
+    cfg = resolve_config(config, overrides)
+    progress = progress or NoProgress()
+    stages = stages or Stages()
+    timer = _Timer()
+    if not path.exists():
+        raise SgprError("log not found", path=path)
+    out_dir = Path(output_dir) if output_dir is not None else default_output_dir(path)
+    input_mcap = input_mcap_path(path) if cfg.with_input else None
+
+    with timer("embed"):
+        model = stages.load_model(cfg)
+    kfs, fixed_frame, cloud_topic = _collect_keyframes(path, cfg, stages, model, timer, progress)
+    n = len(kfs)
+    stamps = np.asarray(kfs.stamps_ns, dtype=np.int64)
+    if n and np.any(np.diff(stamps) < 0):
+        raise SgprError(
+            "keyframe stamps go backwards", path=path, topic=cloud_topic, option="--stamp-source log"
+        )
+    poses = np.asarray(kfs.poses).reshape(-1, 4, 4)
+    E = np.concatenate(kfs.embeddings) if kfs.embeddings else np.zeros((0, 32), dtype=np.float32)
+    travelled = travelled_distance(poses[:, :3, 3])
+    window = Window(
+        cfg.time_window_s,
+        cfg.distance_window_m,
+        cfg.revisit_radius_m,
+        cfg.negative_radius_m,
+        cfg.pair_time_gap_s,
+    )
+    gt = np.asarray(kfs.gt_poses) if kfs.has_gt else None
+    pairs = PairAccumulator(gt[:, :3, 3], stamps, window) if gt is not None else None
+
+    with timer("score"):
+        matches = _search(model, E, stamps, travelled, cfg, pairs, progress)
+        rows = select_candidates(matches, cfg.threshold, cfg.all_queries)
+    with timer("geometry"):
+        ok, pose, inliers, residual = _geometry(rows, kfs, cfg, progress)
+        table = decide(rows, cfg.threshold, travelled, cfg.nms_radius_m, ok)
+    candidates = _candidate_frame(table, stamps, pose, inliers, residual)
+    keyframes = kfs.frame()
+
+    evaluation = None
+    report = None
+    if gt is not None:
+        with timer("evaluate"):
+            best, best_score = matches.best_per_query(n)
+            report = evaluate(
+                best,
+                best_score,
+                gt,
+                stamps,
+                travelled,
+                window,
+                pairs=pairs,
+                candidates=candidates,
+                threshold=cfg.threshold,
+            )
+            evaluation = report.summary
+
+    files: list[Path] = []
+    if write:
+        with timer("write"):
+            files = _write_outputs(
+                out_dir,
+                cfg,
+                candidates,
+                keyframes,
+                kfs,
+                E,
+                poses,
+                stamps,
+                fixed_frame,
+                evaluation,
+                input_mcap,
+                path,
+                model,
+                dump_config(cfg),
+            )
+        if report is not None:
+            with timer("evaluate"):
+                files += report.write(out_dir / "evaluation", cfg.threshold)
+
+    summary = {
+        "log": str(path),
+        "output_dir": str(out_dir) if write else None,
+        "keyframes": n,
+        "candidates": len(candidates),
+        "accepted": int(candidates["accepted"].sum()),
+        "seconds": {k: round(v, 3) for k, v in timer.seconds.items()},
+        "f1_max": None if evaluation is None else evaluation["retrieval"]["f1_max"],
+        "log_duration_s": float((stamps[-1] - stamps[0]) * 1e-9) if n else 0.0,
+    }
+    if write:
+        from sgpr_logs.writers.atomic_files import atomic_write
+
+        with atomic_write(out_dir / "run.json", "w") as f:
+            json.dump({**summary, "versions": versions()}, f, indent=2, sort_keys=True)
+            f.write("\n")
+        files.append(out_dir / "run.json")
+    candidates.attrs["summary"] = summary
+    return DetectionResult(candidates, keyframes, summary, out_dir if write else None, files, evaluation)
+
+
+def _write_outputs(
+    out_dir: Path,
+    cfg: DetectConfig,
+    candidates: pd.DataFrame,
+    keyframes: pd.DataFrame,
+    kfs: Keyframes,
+    E: np.ndarray,
+    poses: np.ndarray,
+    stamps: np.ndarray,
+    fixed_frame: str,
+    evaluation: dict | None,
+    input_mcap: Path | None,
+    path: Path,
+    model,
+    config_text: str,
+) -> list[Path]:
+    from sgpr_logs.writers.atomic_files import atomic_write
+    from sgpr_logs.writers.csv_tables import write_candidates, write_keyframes
+    from sgpr_logs.writers.g2o import write_g2o
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = []
+    with atomic_write(out_dir / "config.yaml", "w") as f:
+        f.write(config_text)
+    files.append(out_dir / "config.yaml")
+    files.append(write_candidates(out_dir / "loop_candidates.csv", candidates))
+    files.append(write_keyframes(out_dir / "keyframes.csv", keyframes))
+    with atomic_write(out_dir / "embeddings.npy", "wb") as f:
+        np.save(f, E, allow_pickle=False)
+    files.append(out_dir / "embeddings.npy")
+    acc = candidates[candidates["accepted"]]
+    loops = []
+    for q, m, *vals in acc[["query_index", "match_index", "x", "y", "z", "qx", "qy", "qz", "qw"]].itertuples(
+        index=False
+    ):
+        if np.isfinite(vals).all():
+            T = _pose_matrices(pd.DataFrame([vals], columns=["x", "y", "z", "qx", "qy", "qz", "qw"]))[0]
+        else:  # no geometric estimate: the odometry's relative pose is the best guess
+            T = np.linalg.inv(poses[q]) @ poses[m]
+        loops.append((int(q), int(m), T))
+    files.append(write_g2o(out_dir / "posegraph.g2o", poses, loops))
+    if cfg.write_mcap or input_mcap is not None:
+        from sgpr_logs.writers.mcap_channels import write_loops_mcap
+
+        metadata = {
+            "config": config_text,
+            "versions": json.dumps(versions(), sort_keys=True),
+            "input": str(path),
+            "model": str(getattr(model, "source", "") or cfg.weights or "default"),
+            "frame_id": fixed_frame,
+        }
+        common = dict(
+            frame_id=fixed_frame,
+            stamps_ns=stamps,
+            poses=poses,
+            graphs=kfs.graphs,
+            candidates=candidates,
+            metadata=metadata,
+            summary=evaluation,
+        )
+        if cfg.write_mcap:
+            files.append(write_loops_mcap(out_dir / "loops.mcap", **common))
+        if input_mcap is not None:
+            files.append(
+                write_loops_mcap(
+                    out_dir / f"{input_mcap.stem}.with_loops.mcap", input_mcap=input_mcap, **common
+                )
+            )
+    return files
+
+
+def detect(
+    path: str | Path,
+    config: DetectConfig | str | Path | dict | None = None,
+    output_dir: str | Path | None = None,
+    **overrides: Any,
+) -> pd.DataFrame:
+    """Loop-closure candidates of a log as a DataFrame (columns as loop_candidates.csv).
+
+    `config` is a DetectConfig, a YAML / TOML path or a mapping; keyword overrides set DetectConfig
+    fields (`threshold=0.8`) or reader options (`gt_file="gt.txt"`). Outputs are written to
+    `output_dir` (default `<log stem>.sgpr/` beside the log) unless `write=False`. The run's summary
+    (keyframes, timings, F1-max) is in `df.attrs["summary"]`.
+    """
+    return run_detection(path, config, output_dir, **overrides).candidates
+
+
+# -- evaluate an existing results folder ---------------------------------------------------------
+
+
+def _gt_at_keyframes(gt_file: Path, keyframes: pd.DataFrame) -> np.ndarray:
+    """Ground-truth poses at the keyframes from a TUM (by stamp, interpolated) or KITTI (by scan
+    index) file."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from sgpr_logs.reader.pose_files import read_pose_file
+
+    table = read_pose_file(gt_file, option="--gt-file")
+    n = len(keyframes)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    if table.stamps_ns is None:
+        idx = keyframes["scan_index"].to_numpy(int)
+        if idx.max(initial=-1) >= len(table.translations):
+            raise PoseError(
+                f"the KITTI file has {len(table.translations)} poses but keyframe scans reach "
+                f"index {idx.max()}",
+                path=gt_file,
+                option="--gt-file",
+            )
+        T[:, :3, :3] = Rotation.from_quat(table.quaternions[idx]).as_matrix()
+        T[:, :3, 3] = table.translations[idx]
+        return T
+    order = np.argsort(table.stamps_ns, kind="stable")
+    ts = table.stamps_ns[order].astype(np.int64)
+    stamps = keyframes["stamp_ns"].to_numpy(np.int64)
+    if len(ts) < 2 or stamps.min() < ts[0] - 100_000_000 or stamps.max() > ts[-1] + 100_000_000:
+        raise PoseError(
+            "the ground-truth file does not cover the keyframe stamps", path=gt_file, option="--gt-file"
+        )
+    t = np.clip(stamps, ts[0], ts[-1])
+    rel = (ts - ts[0]).astype(np.float64) * 1e-9
+    tq = (t - ts[0]).astype(np.float64) * 1e-9
+    for k in range(3):
+        T[:, k, 3] = np.interp(tq, rel, table.translations[order, k])
+    T[:, :3, :3] = Slerp(rel, Rotation.from_quat(table.quaternions[order]))(tq).as_matrix()
+    return T
+
+
+def evaluate_results(
+    results_dir: str | Path, gt_file: str | Path | None = None, model=None, write: bool = True
+) -> dict:
+    """Re-evaluate a results folder (keyframes.csv, embeddings.npy, config.yaml) without detection.
+
+    Ground truth from `gt_file`, else the gt_* columns that detect wrote into keyframes.csv.
+    """
+    from sgpr_logs.evaluation import PairAccumulator, Window, evaluate
+    from sgpr_logs.writers.csv_tables import read_candidates
+
+    d = Path(results_dir)
+    needed = ["keyframes.csv", "embeddings.npy", "config.yaml", "loop_candidates.csv"]
+    missing = [n for n in needed if not (d / n).is_file()]
+    if missing:
+        raise SgprError(
+            f"not a complete detect results folder (missing {', '.join(missing)})",
+            path=d,
+            option="RESULTS_DIR written by `sgpr-logs detect`",
+        )
+    cfg = load_config(d / "config.yaml")
+    keyframes = pd.read_csv(d / "keyframes.csv")
+    if gt_file is not None:
+        gt = _gt_at_keyframes(Path(gt_file), keyframes)
+    elif "gt_x" in keyframes.columns:
+        gt = _pose_matrices(keyframes, "gt_")
+    else:
+        raise PoseError("no ground truth: the run had none", path=d, option="--gt-file")
+    E = np.load(d / "embeddings.npy", allow_pickle=False)
+    if len(E) != len(keyframes):
+        raise SgprError("embeddings.npy and keyframes.csv disagree in length", path=d)
+    stamps = keyframes["stamp_ns"].to_numpy(np.int64)
+    travelled = travelled_distance(keyframes[["x", "y", "z"]].to_numpy(float))
+    window = Window(
+        cfg.time_window_s,
+        cfg.distance_window_m,
+        cfg.revisit_radius_m,
+        cfg.negative_radius_m,
+        cfg.pair_time_gap_s,
+    )
+    if model is None:
+        model = _real_load_model(cfg)
+    pairs = PairAccumulator(gt[:, :3, 3], stamps, window)
+    matches = _search(model, E, stamps, travelled, cfg, pairs)
+    best, best_score = matches.best_per_query(len(E))
+    report = evaluate(
+        best,
+        best_score,
+        gt,
+        stamps,
+        travelled,
+        window,
+        pairs=pairs,
+        candidates=read_candidates(d / "loop_candidates.csv"),
+        threshold=cfg.threshold,
+    )
+    if write:
+        report.write(d / "evaluation", cfg.threshold)
+    return report.summary
