@@ -32,8 +32,8 @@ def _as_tensor(e: np.ndarray | torch.Tensor) -> torch.Tensor:
     return t
 
 
-def score_block(net: SGPRNet, hq: torch.Tensor, hd: torch.Tensor) -> torch.Tensor:
-    """(b1, b2) scores score(q_i, d_j) of one block, as matrix products."""
+def pair_logits(net: SGPRNet, hq: torch.Tensor, hd: torch.Tensor) -> torch.Tensor:
+    """(b1, b2) pre-sigmoid scores of score(q_i, d_j), as matrix products (differentiable)."""
     tn = net.tensor_network
     f, _, t = tn.weight_matrix.shape
     b1, b2 = hq.shape[0], hd.shape[0]
@@ -42,15 +42,15 @@ def score_block(net: SGPRNet, hq: torch.Tensor, hd: torch.Tensor) -> torch.Tenso
     x = (left @ hd.T).view(b1, t, b2)
     vq = hq @ tn.weight_matrix_block[:, :f].T + tn.bias.view(1, -1)  # (b1, T)
     vd = hd @ tn.weight_matrix_block[:, f:].T  # (b2, T)
-    x += vq.unsqueeze(-1)
-    x += vd.T.unsqueeze(0)
-    x.relu_()
+    x = torch.relu(x + vq.unsqueeze(-1) + vd.T.unsqueeze(0))
     fc1, fc2 = net.fully_connected_first, net.scoring_layer
-    hidden = torch.matmul(fc1.weight, x)  # (b1, K, b2)
-    hidden += fc1.bias.view(1, -1, 1)
-    hidden.relu_()
-    out = torch.matmul(fc2.weight, hidden).squeeze(1) + fc2.bias  # (b1, b2)
-    return torch.sigmoid(out)
+    hidden = torch.relu(torch.matmul(fc1.weight, x) + fc1.bias.view(1, -1, 1))  # (b1, K, b2)
+    return torch.matmul(fc2.weight, hidden).squeeze(1) + fc2.bias  # (b1, b2)
+
+
+def score_block(net: SGPRNet, hq: torch.Tensor, hd: torch.Tensor) -> torch.Tensor:
+    """(b1, b2) scores score(q_i, d_j) of one block."""
+    return torch.sigmoid(pair_logits(net, hq, hd))
 
 
 def _ordered_block(net: SGPRNet, q: torch.Tensor, d: torch.Tensor, order: str) -> torch.Tensor:

@@ -1,0 +1,86 @@
+"""Model selection figures on a keyframe set: per-query and pair-protocol F1-max.
+
+Per query (what a loop detector does): the best-scoring earlier keyframe outside the time window
+is the query's prediction; it is a true positive if within `positive_m`; a query is a revisit if
+any eligible keyframe lies within `positive_m`. Pair protocol (the paper's): every eligible pair
+within `positive_m` (positive) or beyond `negative_m` (negative) is scored on its own.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sgpr_logs.model.keyframe_sets import KeyframeSet
+
+
+def _f1_max(scores: np.ndarray, hits: np.ndarray, n_relevant: int) -> tuple[float, float]:
+    """F1-max and its threshold over predictions sorted by score (ties decided together)."""
+    if n_relevant == 0 or len(scores) == 0:
+        return 0.0, float("nan")
+    order = np.argsort(-scores, kind="stable")
+    s, h = scores[order], hits[order].astype(np.float64)
+    tp = np.cumsum(h)
+    n = np.arange(1, len(s) + 1)
+    last = np.r_[s[1:] != s[:-1], True]  # a threshold keeps every prediction with an equal score
+    precision, recall = tp[last] / n[last], tp[last] / n_relevant
+    f1 = np.where(precision + recall > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
+    best = int(np.argmax(f1))
+    return float(f1[best]), float(s[last][best])
+
+
+def eligible(stamps_ns: np.ndarray, time_gap_s: float) -> np.ndarray:
+    """(M, M) bool: column j is earlier than row i by at least the time gap."""
+    t = np.asarray(stamps_ns, dtype=np.int64)
+    return (t[:, None] - t[None, :]).astype(np.float64) * 1e-9 >= time_gap_s
+
+
+def per_query_f1_max(
+    scores: np.ndarray,
+    stamps_ns: np.ndarray,
+    distances: np.ndarray,
+    time_gap_s: float = 30.0,
+    positive_m: float = 3.0,
+) -> dict[str, float]:
+    ok = eligible(stamps_ns, time_gap_s)
+    has = ok.any(axis=1)
+    masked = np.where(ok, scores, -np.inf)
+    best = masked.argmax(axis=1)
+    rows = np.flatnonzero(has)
+    hit = distances[rows, best[rows]] <= positive_m
+    revisit = (ok & (distances <= positive_m)).any(axis=1)
+    f1, threshold = _f1_max(masked[rows, best[rows]], hit, int(revisit.sum()))
+    return {
+        "per_query_f1_max": f1,
+        "per_query_threshold": threshold,
+        "revisits": float(revisit.sum()),
+        "top1_recall": float(hit[revisit[rows]].mean()) if revisit.any() else float("nan"),
+    }
+
+
+def pair_f1_max(
+    scores: np.ndarray,
+    stamps_ns: np.ndarray,
+    distances: np.ndarray,
+    time_gap_s: float = 30.0,
+    positive_m: float = 3.0,
+    negative_m: float = 20.0,
+) -> dict[str, float]:
+    ok = eligible(stamps_ns, time_gap_s)
+    pos, neg = ok & (distances <= positive_m), ok & (distances >= negative_m)
+    keep = pos | neg
+    f1, threshold = _f1_max(scores[keep], pos[keep], int(pos.sum()))
+    return {"pair_f1_max": f1, "pair_threshold": threshold, "pairs_positive": float(pos.sum())}
+
+
+def evaluate_scores(
+    scores: np.ndarray,
+    ks: KeyframeSet,
+    time_gap_s: float = 30.0,
+    positive_m: float = 3.0,
+    negative_m: float = 20.0,
+) -> dict[str, float]:
+    """Both protocols on one log's (M, M) score matrix."""
+    d = ks.planar_distances()
+    out = per_query_f1_max(scores, ks.stamps_ns, d, time_gap_s, positive_m)
+    out.update(pair_f1_max(scores, ks.stamps_ns, d, time_gap_s, positive_m, negative_m))
+    return out
