@@ -162,7 +162,7 @@ def to_ros1(msg):
     return cls(**values)
 
 
-def write_log(path: Path, fmt: str, messages: list[Msg]) -> Path:
+def write_log(path: Path, fmt: str, messages: list[Msg], chunk_size: int = 1 << 20) -> Path:
     """Write messages (log-time order is kept as given) in one of FORMATS; returns the log path."""
     messages = sorted(messages, key=lambda m: m.log_time_ns)
     topics: dict[str, str] = {}
@@ -174,7 +174,7 @@ def write_log(path: Path, fmt: str, messages: list[Msg]) -> Path:
         ros1 = fmt == "mcap-ros1"
         compression = CompressionType.ZSTD if fmt == "mcap-zstd" else CompressionType.NONE
         with path.open("wb") as f:
-            w = Writer(f, compression=compression, chunk_size=1 << 20)
+            w = Writer(f, compression=compression, chunk_size=chunk_size)
             w.start(profile="ros1" if ros1 else "ros2", library="sgpr-logs tests")
             channels = {}
             for topic, msgtype in topics.items():

@@ -135,44 +135,49 @@ class McapContainer:
             yield from self._file_messages(f, wanted)
 
     def _file_messages(self, f: Path, wanted: set[str] | None) -> Iterator[RawMessage]:
-        from mcap.records import Channel, DataEnd, Message, Schema
-        from mcap.stream_reader import StreamReader
+        from mcap.records import Channel, Chunk, DataEnd, Message, Schema
+        from mcap.stream_reader import StreamReader, breakup_chunk
 
         size = f.stat().st_size
         schemas: dict[int, Schema] = {}
         channels: dict[int, tuple[Channel, str, str]] = {}
         seen_data_end = False
+        good = 0  # end of the last record read whole
         with f.open("rb") as fh:
-            records = StreamReader(fh, record_size_limit=1 << 32).records
+            records = StreamReader(fh, emit_chunks=True, record_size_limit=1 << 32).records
             while True:
                 try:
                     record = next(records)
+                    # A chunk's CRC covers its uncompressed records: a flipped byte stops here.
+                    batch = (
+                        breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else (record,)
+                    )
                 except StopIteration:
                     return
-                except (
-                    Exception
-                ) as exc:  # any damage (short read, bad length, bad zstd frame) ends the stream
-                    self._warn_damage(f, fh.tell(), size, exc, seen_data_end)
+                except Exception as exc:  # any damage (short read, bad length, CRC, zstd frame) ends it
+                    self._warn_damage(f, good, size, exc, seen_data_end)
                     return
-                if isinstance(record, Message):
-                    entry = channels.get(record.channel_id)
-                    if entry is None:
-                        continue
-                    channel, msgtype, encoding = entry
-                    if wanted is not None and channel.topic not in wanted:
-                        continue
-                    yield RawMessage(channel.topic, msgtype, record.log_time, record.data, encoding)
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    schema = schemas.get(record.schema_id)
-                    msgtype = normalize_msgtype(schema.name) if schema else ""
-                    encoding = _ENCODINGS.get(record.message_encoding, record.message_encoding)
-                    channels[record.id] = (record, msgtype, encoding)
-                    if schema is not None and encoding in self._known:
-                        self._register(schema, msgtype, encoding)
-                elif isinstance(record, DataEnd):
-                    seen_data_end = True
+                good = fh.tell()
+                for rec in batch:
+                    if isinstance(rec, Message):
+                        entry = channels.get(rec.channel_id)
+                        if entry is None:
+                            continue
+                        channel, msgtype, encoding = entry
+                        if wanted is not None and channel.topic not in wanted:
+                            continue
+                        yield RawMessage(channel.topic, msgtype, rec.log_time, rec.data, encoding)
+                    elif isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        schema = schemas.get(rec.schema_id)
+                        msgtype = normalize_msgtype(schema.name) if schema else ""
+                        encoding = _ENCODINGS.get(rec.message_encoding, rec.message_encoding)
+                        channels[rec.id] = (rec, msgtype, encoding)
+                        if schema is not None and encoding in self._known:
+                            self._register(schema, msgtype, encoding)
+                    elif isinstance(rec, DataEnd):
+                        seen_data_end = True
 
     def _warn_damage(self, f: Path, pos: int, size: int, exc: Exception, complete: bool) -> None:
         if f in self._warned:
@@ -181,7 +186,7 @@ class McapContainer:
         what = type(exc).__name__ if not str(exc) else f"{type(exc).__name__}: {exc}"
         if complete:
             log.warning(
-                "%s: damaged summary section at byte %d of %d (%s); all messages were read",
+                "%s: damaged summary section after byte %d of %d (%s); all messages were read",
                 f,
                 pos,
                 size,
@@ -189,7 +194,7 @@ class McapContainer:
             )
         else:
             log.warning(
-                "%s: damaged or truncated at about byte %d of %d (%s); read the messages before it",
+                "%s: damaged or truncated after byte %d of %d (%s); read the messages before it",
                 f,
                 pos,
                 size,
@@ -258,6 +263,12 @@ class McapContainer:
             if raw.encoding == "cdr":
                 return store.deserialize_cdr(raw.data, raw.msgtype)
             return store.deserialize_ros1(raw.data, raw.msgtype)
+        except KeyError as exc:
+            raise MessageDecodeError(
+                f"unknown message type {raw.msgtype!r} (its definition uses unknown type {exc})",
+                path=self.path,
+                topic=raw.topic,
+            ) from None
         except (SerdeError, ValueError, IndexError) as exc:
             raise MessageDecodeError(
                 f"cannot decode {raw.msgtype}: {exc}", path=self.path, topic=raw.topic

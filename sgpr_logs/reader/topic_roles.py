@@ -42,7 +42,10 @@ def looks_like_ground_truth(topic: str) -> bool:
 
 
 def describe(topics: list[TopicInfo]) -> str:
-    return ", ".join(f"{t.name} ({t.msgtype.replace('/msg/', '/')}, {t.count})" for t in topics)
+    return ", ".join(
+        f"{t.name} ({t.msgtype.replace('/msg/', '/')}, {t.count})"
+        for t in sorted(topics, key=lambda t: t.name)
+    )
 
 
 def _require(

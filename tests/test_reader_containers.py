@@ -1,0 +1,198 @@
+"""Every container written by the rosbags / mcap writers gives the same scans; damage and user mistakes."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+
+import numpy as np
+import pytest
+from reader_log_fixtures import FORMATS, PC2, TS2, Msg, sim_messages, suffix, write_log, xyz_label_cloud
+
+from sgpr_logs.errors import LogReadError, MessageDecodeError
+from sgpr_logs.reader import ReadOptions, open_log
+
+T0 = 1_700_000_000_000_000_000
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return sim_messages(n_scans=6, points=300)
+
+
+def _clouds(sim):
+    return [m.msg for m in sim if m.topic == "/lidar/points"]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_each_container_gives_the_written_clouds(tmp_path, sim, fmt):
+    path = write_log(tmp_path / f"log{suffix(fmt)}", fmt, sim)
+    with open_log(path) as log:
+        topics = log.topics()
+        assert topics["/lidar/points"].count == 6
+        assert topics["/odom"].msgtype == "nav_msgs/msg/Odometry"
+        scans = list(log.scans())
+        info = log.info()
+    assert info.cloud_frame == "lidar"
+    assert [f.name for f in info.cloud_fields] == ["x", "y", "z", "intensity", "label"]
+    assert [s.index for s in scans] == list(range(6))
+    for scan, msg in zip(scans, _clouds(sim), strict=True):
+        raw = np.frombuffer(bytes(msg.data), dtype=np.float32).reshape(-1, 5)
+        np.testing.assert_array_equal(scan.xyz, raw[:, :3])
+        np.testing.assert_array_equal(scan.labels, raw[:, 4].view(np.uint32))
+        assert scan.stamp_ns == msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        assert scan.log_time_ns == scan.stamp_ns + 5000
+        assert scan.topic == "/lidar/points" and scan.frame_id == "lidar"
+
+
+def test_stamp_source_log_uses_log_time(tmp_path, sim):
+    path = write_log(tmp_path / "log.mcap", "mcap", sim)
+    with open_log(path, ReadOptions(stamp_source="log")) as log:
+        scans = list(log.scans())
+    assert all(s.stamp_ns == s.log_time_ns for s in scans)
+    assert scans[0].stamp_ns % 1_000_000 == 5000
+
+
+def test_ros2_folder_opened_by_metadata_or_db3(tmp_path, sim):
+    folder = write_log(tmp_path / "bag", "ros2-sqlite3", sim)
+    db3 = next(folder.glob("*.db3"))
+    for target in (folder, folder / "metadata.yaml", db3):
+        with open_log(target) as log:
+            assert log.kind == "ros2 bag (sqlite3)"
+            assert len(list(log.scans())) == 6
+
+
+def test_old_ros2_bag_without_definitions_uses_default_types(tmp_path, sim):
+    import sqlite3
+
+    folder = write_log(tmp_path / "old", "ros2-sqlite3", sim)
+    db3 = next(folder.glob("*.db3"))
+    con = sqlite3.connect(db3)
+    tables = {r[0] for r in con.execute("select name from sqlite_master where type='table'")}
+    if "message_definitions" in tables:
+        con.execute("delete from message_definitions")
+    con.commit()
+    con.close()
+    meta = folder / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("type_description_hash: RIHS01_", "type_description_hash: x"))
+    with open_log(folder) as log:
+        assert len(list(log.scans())) == 6
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "mcap-zstd"])
+def test_truncated_mcap_reads_what_is_before_the_damage(tmp_path, fmt, caplog):
+    msgs = sim_messages(n_scans=20, points=2000)
+    path = write_log(tmp_path / "full.mcap", fmt, msgs, chunk_size=32 * 1024)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 6 // 10])
+    with caplog.at_level(logging.WARNING), open_log(cut) as log:
+        scans = list(log.scans())
+    assert 5 <= len(scans) < 20
+    assert [s.index for s in scans] == list(range(len(scans)))
+    full = [m.msg for m in msgs if m.topic == "/lidar/points"]
+    np.testing.assert_array_equal(
+        scans[-1].xyz[:3, 0], np.frombuffer(bytes(full[len(scans) - 1].data), "<f4")[:15:5]
+    )
+    assert "truncated after byte" in caplog.text
+    assert caplog.text.count("truncated after byte") == 1  # once per file, not once per pass
+
+
+def test_damaged_mcap_chunk_stops_with_warning(tmp_path, caplog):
+    msgs = sim_messages(n_scans=20, points=2000)
+    path = write_log(tmp_path / "full.mcap", "mcap-zstd", msgs, chunk_size=32 * 1024)
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = b"\xff" * 64
+    path.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING), open_log(path) as log:
+        scans = list(log.scans())
+    assert 0 < len(scans) < 20
+    assert "damaged" in caplog.text
+
+
+def test_user_mistakes_are_one_line_errors(tmp_path):
+    with pytest.raises(LogReadError, match="no such file"):
+        open_log(tmp_path / "missing.mcap")
+    (tmp_path / "empty_dir").mkdir()
+    with pytest.raises(LogReadError, match="not a ROS 2 bag"):
+        open_log(tmp_path / "empty_dir")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"hello world, not a log at all")
+    with pytest.raises(LogReadError, match="unknown magic"):
+        open_log(junk)
+    empty = tmp_path / "empty.bag"
+    empty.write_bytes(b"")
+    with pytest.raises(LogReadError, match="empty"):
+        open_log(empty)
+    bad_mcap = tmp_path / "bad.mcap"
+    bad_mcap.write_bytes(b"\x89MCAP0\r\n")
+    with pytest.raises(LogReadError, match="not a readable MCAP"):
+        open_log(bad_mcap)
+
+
+def test_truncated_ros1_bag_is_a_clear_error(tmp_path):
+    path = write_log(tmp_path / "log.bag", "ros1", sim_messages(n_scans=3))
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(path.read_bytes()[:3000])
+    with pytest.raises(LogReadError, match="reindex") as err:
+        open_log(cut)
+    assert "\n" not in str(err.value)
+
+
+def test_unsupported_message_encoding_is_decode_error(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "proto.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(PC2, "ros2msg", TS2.generate_msgdef(PC2, ros_version=2)[0].encode())
+        cid = w.register_channel("/points", "protobuf", sid)
+        w.add_message(cid, T0, b"\x00\x01\x02", T0)
+        w.finish()
+    with open_log(path) as log, pytest.raises(MessageDecodeError, match="not supported"):
+        list(log.scans())
+
+
+def test_unknown_message_type_is_decode_error(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "custom.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("sensor_msgs/msg/PointCloud2", "ros2msg", b"this is not a msg definition !!")
+        cid = w.register_channel("/points", "cdr", sid)
+        w.add_message(cid, T0, b"\x00\x01\x00\x00", T0)
+        w.finish()
+    with open_log(path) as log, pytest.raises(MessageDecodeError) as err:
+        list(log.scans())
+    assert "/points" in str(err.value)
+
+
+def test_scans_stream_one_cloud_at_a_time(tmp_path):
+    """Memory stays bounded: earlier scans are not kept alive by the reader."""
+    import gc
+    import weakref
+
+    msgs = [
+        Msg("/c", PC2, T0 + i, xyz_label_cloud(T0 + i, "l", np.ones((1000, 3), np.float32)))
+        for i in range(30)
+    ]
+    path = write_log(tmp_path / "s.mcap", "mcap", msgs)
+    with open_log(path) as log:
+        refs = []
+        for scan in log.scans():
+            refs.append(weakref.ref(scan.xyz))
+        del scan
+        gc.collect()
+        assert sum(r() is not None for r in refs) <= 1
+
+
+def test_copy_of_a_ros2_folder_reads_the_same(tmp_path, sim):
+    folder = write_log(tmp_path / "bag", "ros2-mcap", sim)
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    with open_log(copy) as a, open_log(folder) as b:
+        assert [s.stamp_ns for s in a.scans()] == [s.stamp_ns for s in b.scans()]
