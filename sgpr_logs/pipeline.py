@@ -89,7 +89,7 @@ def _real_keyframer(cfg: DetectConfig) -> Callable[[Any], bool]:
     }
     kwargs = {k: v for k, v in wanted.items() if v is not None and k in names}
     keyframer = Keyframer(KeyframeConfig(**kwargs))
-    return lambda ps: bool(keyframer.accept(ps.scan.stamp_ns, ps.pose))
+    return lambda ps: keyframer.accept(ps.scan.stamp_ns, ps.pose, ps.scan.index) is not None
 
 
 def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
