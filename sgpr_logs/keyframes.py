@@ -1,0 +1,138 @@
+"""Pose-driven keyframe selection: a new keyframe once the sensor has moved far enough.
+
+A scan becomes a keyframe when, relative to the last keyframe, the sensor has moved at least
+`distance_m`, or turned at least `angle_deg`, or `time_s` has passed; the first scan is always a
+keyframe. Distance is the straight-line displacement from the last keyframe, not the summed path,
+so pose jitter of a vehicle standing still does not add up to new keyframes. The angle is that of
+the relative rotation (any axis), so it needs no assumption about how the sensor is mounted.
+Criteria set to None are off; with all off every scan is a keyframe.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from sgpr_logs.errors import ConfigError
+from sgpr_logs.records import PosedScan
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """Keyframe spacing; the defaults give one keyframe per metre of travel."""
+
+    distance_m: float | None = 1.0
+    angle_deg: float | None = None
+    time_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name, option in (
+            ("distance_m", "--keyframe-distance"),
+            ("angle_deg", "--keyframe-angle"),
+            ("time_s", "--keyframe-time"),
+        ):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(
+                    f"keyframe {name} must be a positive number or off, got {value}", option=option
+                )
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """A selected scan: its keyframe index, the index of the source scan, its stamp and pose."""
+
+    index: int
+    scan_index: int
+    stamp_ns: int
+    pose: np.ndarray  # (4, 4) float64, fixed <- sensor
+
+
+class Keyframer:
+    """Streaming selector: feed poses in time order, get a `Keyframe` back for each one kept."""
+
+    def __init__(self, config: KeyframeConfig | None = None) -> None:
+        self.config = KeyframeConfig() if config is None else config
+        self._last: Keyframe | None = None
+        self._count = 0
+        self._seen = 0
+        self._cos_limit = (
+            None
+            if self.config.angle_deg is None
+            else math.cos(math.radians(min(self.config.angle_deg, 180.0)))
+        )
+
+    @property
+    def count(self) -> int:
+        """Keyframes selected so far."""
+        return self._count
+
+    def accept(self, stamp_ns: int, pose: np.ndarray, scan_index: int | None = None) -> Keyframe | None:
+        """The keyframe this scan becomes, or None when it is too close to the last keyframe.
+
+        `scan_index` defaults to the number of poses fed so far. A stamp earlier than the last
+        keyframe's is skipped with a warning (damaged or unsorted logs).
+        """
+        scan_index = self._seen if scan_index is None else int(scan_index)
+        self._seen += 1
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            log.warning("scan %d at %d ns has no valid pose; skipped for keyframing", scan_index, stamp_ns)
+            return None
+        last = self._last
+        if last is not None:
+            if stamp_ns < last.stamp_ns:
+                log.warning(
+                    "scan %d stamp %d ns is earlier than the last keyframe's (%d ns); skipped",
+                    scan_index,
+                    stamp_ns,
+                    last.stamp_ns,
+                )
+                return None
+            if not self._far_enough(last, stamp_ns, pose):
+                return None
+        kf = Keyframe(self._count, scan_index, int(stamp_ns), pose.copy())
+        self._last = kf
+        self._count += 1
+        return kf
+
+    def _far_enough(self, last: Keyframe, stamp_ns: int, pose: np.ndarray) -> bool:
+        cfg = self.config
+        if cfg.distance_m is None and cfg.angle_deg is None and cfg.time_s is None:
+            return True
+        if cfg.distance_m is not None:
+            step = pose[:3, 3] - last.pose[:3, 3]
+            if float(step @ step) >= cfg.distance_m**2:
+                return True
+        if self._cos_limit is not None:
+            # cos of the relative rotation angle: (trace(R_last^T R) - 1) / 2
+            cos_angle = (float(np.sum(last.pose[:3, :3] * pose[:3, :3])) - 1.0) / 2.0
+            if cos_angle <= self._cos_limit + 1e-12:
+                return True
+        return cfg.time_s is not None and (stamp_ns - last.stamp_ns) >= cfg.time_s * 1e9
+
+    def select(self, scans: Iterable[PosedScan]) -> Iterator[tuple[Keyframe, PosedScan]]:
+        """The keyframes of a stream of posed scans (the scan's own index is the source index)."""
+        for ps in scans:
+            kf = self.accept(ps.scan.stamp_ns, ps.pose, ps.scan.index)
+            if kf is not None:
+                yield kf, ps
+
+
+def select_keyframes(
+    stamps_ns: Iterable[int], poses: Iterable[np.ndarray], config: KeyframeConfig | None = None
+) -> list[Keyframe]:
+    """Keyframes of a whole pose sequence (scan index = position in the sequence)."""
+    keyframer = Keyframer(config)
+    out = []
+    for i, (stamp, pose) in enumerate(zip(stamps_ns, poses, strict=True)):
+        kf = keyframer.accept(int(stamp), pose, i)
+        if kf is not None:
+            out.append(kf)
+    return out

@@ -1,0 +1,452 @@
+"""Labelled scan -> semantic graph: per-class Euclidean clustering, one node per cluster.
+
+Clustering is exact Euclidean clustering (single linkage: two points of a class are joined when
+they lie within the class tolerance, clusters are the connected components), the result PCL's
+`EuclideanClusterExtraction` gives the authors, computed without a per-point search:
+
+1. Every class is scaled by 1 / tolerance, so all classes share tolerance 1, and classes are moved
+   apart so that they never touch. One pass then clusters all classes at once.
+2. Points are hashed into cells of edge 1/sqrt(3): any two points of a cell lie within 1, so a cell
+   is joined whole. Points within 1 of each other lie in cells at most 2 apart on each axis.
+3. Candidate cell pairs (Chebyshev distance <= 2, from a cKDTree on the occupied cells) whose point
+   bounding boxes are more than 1 apart are dropped; pairs whose boxes lie wholly within 1, or
+   whose representative points do, are joined at once.
+4. Only the pairs left undecided that still link different components need points: the points of
+   such a cell within 1 of the partner cell's box go into one cKDTree, its `query_pairs(1)` edges
+   between different components are added, and `connected_components` gives the clusters.
+
+No approximation is made: the result depends neither on the grid origin nor on the point order,
+so rotating a scan rotates the centroids and changes nothing else. Vehicles are split by their
+instance ids instead when the labels carry them (the authors keep instances of more than 20
+points); points of such a class without an instance id (0) are clustered as above.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from sgpr_logs.errors import ConfigError, LabelError
+from sgpr_logs.label_maps import NODE_CLASS_NAMES, NUM_NODE_CLASSES, LabelMap
+
+# The authors' parameters, per node class (car, truck, other-vehicle, sidewalk, other-ground,
+# building, fence, vegetation, trunk, terrain, pole, traffic-sign).
+AUTHORS_TOLERANCE_M: tuple[float, ...] = (0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 0.5, 2.0, 0.2, 2.0, 0.2, 0.2)
+AUTHORS_MIN_POINTS: tuple[int, ...] = (100, 100, 100, 300, 300, 300, 100, 200, 50, 300, 100, 50)
+_CELL = 1.0 / math.sqrt(3.0)  # cell edge in tolerance units: a cell's diagonal is exactly 1
+_GROUND_SAMPLE = 4096
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """How a labelled scan becomes nodes; defaults are the SG-PR authors' values.
+
+    `max_points` is PCL's maximum cluster size, which the authors set to 50000 (larger clusters
+    are dropped, not split); None keeps every cluster. When a scan gives more than `max_nodes`
+    nodes, the clusters with most points are kept (ties: nearer to the sensor, then class), a
+    deterministic replacement for the authors' random subsampling.
+    """
+
+    tolerance_m: tuple[float, ...] = AUTHORS_TOLERANCE_M
+    min_points: tuple[int, ...] = AUTHORS_MIN_POINTS
+    max_points: int | None = 50000
+    instance_classes: tuple[int, ...] = (0, 1, 2)  # split by instance id when labels carry ids
+    min_instance_points: int = 21  # the authors keep instances of more than 20 points
+    max_nodes: int = 100
+    # Ground plane under the sensor, from ground-labelled points within this horizontal radius.
+    ground_radius_m: float = 20.0
+    ground_min_points: int = 100
+    ground_inlier_m: float = 0.2
+    ground_max_tilt_deg: float = 30.0
+    seed: int = 0  # RANSAC sampling of the ground plane
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tolerance_m", tuple(float(t) for t in self.tolerance_m))
+        object.__setattr__(self, "min_points", tuple(int(m) for m in self.min_points))
+        object.__setattr__(self, "instance_classes", tuple(int(c) for c in self.instance_classes))
+        if len(self.tolerance_m) != NUM_NODE_CLASSES or not all(t > 0 for t in self.tolerance_m):
+            raise ConfigError(f"tolerance_m needs {NUM_NODE_CLASSES} positive values (one per node class)")
+        if len(self.min_points) != NUM_NODE_CLASSES or not all(m >= 1 for m in self.min_points):
+            raise ConfigError(f"min_points needs {NUM_NODE_CLASSES} values >= 1 (one per node class)")
+        if self.max_points is not None and self.max_points < 1:
+            raise ConfigError("max_points must be >= 1 or None")
+        if not all(0 <= c < NUM_NODE_CLASSES for c in self.instance_classes):
+            raise ConfigError(f"instance_classes must lie in 0..{NUM_NODE_CLASSES - 1}")
+        if self.max_nodes < 1 or self.min_instance_points < 1:
+            raise ConfigError("max_nodes and min_instance_points must be >= 1")
+        if not (self.ground_radius_m > 0 and self.ground_inlier_m > 0 and 0 < self.ground_max_tilt_deg < 90):
+            raise ConfigError(
+                "ground_radius_m and ground_inlier_m must be > 0, ground_max_tilt_deg in (0, 90)"
+            )
+
+    @staticmethod
+    def with_class(
+        name: str, *, tolerance_m: float | None = None, min_points: int | None = None
+    ) -> GraphConfig:
+        """The default config with one class's tolerance or minimum size changed."""
+        return GraphConfig().replace_class(name, tolerance_m=tolerance_m, min_points=min_points)
+
+    def replace_class(
+        self, name: str, *, tolerance_m: float | None = None, min_points: int | None = None
+    ) -> GraphConfig:
+        if name not in NODE_CLASS_NAMES:
+            raise ConfigError(f"unknown node class {name!r}; expected one of {', '.join(NODE_CLASS_NAMES)}")
+        k = NODE_CLASS_NAMES.index(name)
+        tol, mins = list(self.tolerance_m), list(self.min_points)
+        if tolerance_m is not None:
+            tol[k] = tolerance_m
+        if min_points is not None:
+            mins[k] = min_points
+        return replace(self, tolerance_m=tuple(tol), min_points=tuple(mins))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class SemanticGraph:
+    """Nodes of one scan: class (0..11), centroid (m, sensor frame) and point count.
+
+    `ground_height` is the z of the ground plane under the sensor (at x = y = 0) in the sensor
+    frame, nan when unknown; `gravity_rotation` rotates sensor-frame vectors into a frame whose z
+    axis is the ground normal (identity when unknown). `stamp_ns` and `pose` (4x4) are optional
+    and used by the authors' JSON format; the pipeline keeps them beside the graph.
+    """
+
+    classes: np.ndarray  # (K,) int64
+    centroids: np.ndarray  # (K, 3) float32
+    point_counts: np.ndarray  # (K,) int64; 0 when unknown (graphs read from the authors' files)
+    ground_height: float = float("nan")
+    gravity_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    stamp_ns: int | None = None
+    pose: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        classes = np.asarray(self.classes).reshape(-1)
+        if classes.size and (
+            classes.dtype.kind not in "iu" or classes.min() < 0 or classes.max() >= NUM_NODE_CLASSES
+        ):
+            raise ValueError(f"node classes must be integers in 0..{NUM_NODE_CLASSES - 1}")
+        centroids = np.asarray(self.centroids, dtype=np.float32).reshape(-1, 3)
+        counts = np.asarray(self.point_counts).reshape(-1)
+        if len(centroids) != len(classes) or len(counts) != len(classes):
+            raise ValueError(
+                f"{len(classes)} classes, {len(centroids)} centroids and {len(counts)} point counts differ"
+            )
+        if not np.isfinite(centroids).all():
+            raise ValueError("node centroids must be finite")
+        rotation = np.asarray(self.gravity_rotation, dtype=np.float64)
+        if rotation.shape != (3, 3):
+            raise ValueError(f"gravity_rotation must be 3x3, got {rotation.shape}")
+        object.__setattr__(self, "classes", _frozen(classes.astype(np.int64)))
+        object.__setattr__(self, "centroids", _frozen(centroids))
+        object.__setattr__(self, "point_counts", _frozen(counts.astype(np.int64)))
+        object.__setattr__(self, "ground_height", float(self.ground_height))
+        object.__setattr__(self, "gravity_rotation", _frozen(rotation))
+        if self.stamp_ns is not None:
+            object.__setattr__(self, "stamp_ns", int(self.stamp_ns))
+        if self.pose is not None:
+            pose = np.asarray(self.pose, dtype=np.float64)
+            if pose.shape != (4, 4):
+                raise ValueError(f"pose must be 4x4, got {pose.shape}")
+            object.__setattr__(self, "pose", _frozen(pose))
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.classes.shape[0])
+
+    def __len__(self) -> int:
+        return self.num_nodes
+
+    def class_counts(self) -> np.ndarray:
+        """(12,) number of nodes per class."""
+        return np.bincount(self.classes, minlength=NUM_NODE_CLASSES)
+
+    def aligned_centroids(self) -> np.ndarray:
+        """(K, 3) float32 centroids in the gravity-aligned frame, z = height above the ground plane.
+
+        Without a ground estimate the rotation is applied and z stays relative to the sensor.
+        """
+        aligned = self.centroids.astype(np.float64) @ self.gravity_rotation.T
+        if np.isfinite(self.ground_height):
+            aligned[:, 2] -= self.gravity_rotation[2, 2] * self.ground_height
+        return aligned.astype(np.float32)
+
+    def with_meta(self, *, stamp_ns: int | None = None, pose: np.ndarray | None = None) -> SemanticGraph:
+        """A copy carrying a stamp and a pose (for the authors' file format)."""
+        return replace(self, stamp_ns=stamp_ns, pose=pose)
+
+    @staticmethod
+    def empty() -> SemanticGraph:
+        return SemanticGraph(np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros(0, np.int64))
+
+
+_DEFAULT_CONFIG = GraphConfig()
+_DEFAULT_MAP: LabelMap | None = None
+
+
+def _default_map() -> LabelMap:
+    global _DEFAULT_MAP
+    if _DEFAULT_MAP is None:
+        _DEFAULT_MAP = LabelMap.semantickitti()
+    return _DEFAULT_MAP
+
+
+def build_graph(
+    xyz: np.ndarray,
+    labels: np.ndarray | None,
+    config: GraphConfig | None = None,
+    label_map: LabelMap | None = None,
+) -> SemanticGraph:
+    """The semantic graph of one labelled scan (points in the sensor frame, raw labels)."""
+    config = _DEFAULT_CONFIG if config is None else config
+    label_map = _default_map() if label_map is None else label_map
+    if labels is None:
+        raise LabelError("semantic graphs need per-point labels", option="--label-topic or --label-field")
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise LabelError(f"points must be an (N, 3) array, got shape {xyz.shape}")
+    labels = np.asarray(labels).reshape(-1) if np.ndim(labels) else np.asarray(labels)
+    if labels.ndim != 1 or len(labels) != len(xyz):
+        raise LabelError(
+            f"{labels.size} labels for {len(xyz)} points", option="--label-topic or --label-field"
+        )
+    xyz = xyz[:, :3]
+    raw_class, instance = label_map.split(labels)
+    node = label_map.node_table[raw_class]
+    ground = label_map.ground_table[raw_class]
+    if not np.isfinite(xyz).all():  # Scan rows are finite already; arrays from elsewhere may not be
+        finite = np.isfinite(xyz).all(axis=1)
+        node = np.where(finite, node, -1)
+        ground &= finite
+    height, rotation = estimate_ground(xyz[ground], config)
+
+    idx = np.flatnonzero(node >= 0)
+    if idx.size == 0:
+        return replace(SemanticGraph.empty(), ground_height=height, gravity_rotation=rotation)
+    points = xyz[idx].astype(np.float64)
+    cls = node[idx].astype(np.int64)
+    inst = instance[idx]
+
+    # Classes split by instance: those listed whose points carry at least one instance id here.
+    has_id = inst != 0
+    split = np.zeros(NUM_NODE_CLASSES, dtype=bool)
+    split[list(config.instance_classes)] = True
+    split &= np.bincount(cls[has_id], minlength=NUM_NODE_CLASSES) > 0
+    by_instance = split[cls] & has_id
+
+    cluster = np.empty(len(idx), dtype=np.int64)
+    euclid = ~by_instance
+    tol = np.asarray(config.tolerance_m, dtype=np.float64)
+    n_euclid = 0
+    if euclid.any():
+        comp = euclidean_clusters(points[euclid], cls[euclid], tol)
+        cluster[euclid] = comp
+        n_euclid = int(comp.max()) + 1 if comp.size else 0
+    if by_instance.any():
+        key = (cls[by_instance] << 32) | inst[by_instance].astype(np.int64)
+        _, inv = np.unique(key, return_inverse=True)
+        cluster[by_instance] = inv.reshape(-1) + n_euclid
+
+    n_clusters = int(cluster.max()) + 1
+    counts = np.bincount(cluster, minlength=n_clusters)
+    cluster_class = np.zeros(n_clusters, dtype=np.int64)
+    cluster_class[cluster] = cls
+    from_instance = np.arange(n_clusters) >= n_euclid
+    min_points = np.asarray(config.min_points, dtype=np.int64)[cluster_class]
+    min_points[from_instance] = config.min_instance_points
+    keep = counts >= min_points
+    if config.max_points is not None:
+        keep &= from_instance | (counts <= config.max_points)
+    sums = np.stack(
+        [np.bincount(cluster, weights=points[:, j], minlength=n_clusters) for j in range(3)], axis=1
+    )
+    kept = np.flatnonzero(keep)
+    centroids = sums[kept] / counts[kept, None]
+    classes, counts = cluster_class[kept], counts[kept]
+    order = node_order(classes, centroids, counts, config.max_nodes)
+    return SemanticGraph(classes[order], centroids[order].astype(np.float32), counts[order], height, rotation)
+
+
+def node_order(classes: np.ndarray, centroids: np.ndarray, counts: np.ndarray, max_nodes: int) -> np.ndarray:
+    """Indices of the nodes kept, in output order.
+
+    Output order is the authors' (class, then larger clusters first), ties broken by distance to
+    the sensor and then by the centroid, so equal input gives equal graphs. Past `max_nodes`, the
+    clusters with most points are kept (ties: nearer first, then class).
+    """
+    dist = np.einsum("ij,ij->i", centroids, centroids)
+    x, y, z = centroids.T
+    if len(classes) > max_nodes:
+        rank = np.lexsort((z, y, x, classes, dist, -counts))
+        keep = rank[:max_nodes]
+        sub = np.lexsort((z[keep], y[keep], x[keep], dist[keep], -counts[keep], classes[keep]))
+        return keep[sub]
+    return np.lexsort((z, y, x, dist, -counts, classes))
+
+
+def euclidean_clusters(points: np.ndarray, groups: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
+    """Exact Euclidean clustering of each group (class) with its own tolerance; (N,) cluster ids.
+
+    `tolerance[g]` is the distance (m) within which two points of group `g` are joined. Cluster ids
+    run 0..M-1 and never mix groups. See the module docstring for the method. Arrays are handled
+    as (3, N) rows, since numpy reduces contiguous rows much faster than (N, 3) columns.
+    """
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    scaled = np.ascontiguousarray(np.asarray(points).T, dtype=np.float64)
+    scaled *= 1.0 / tolerance[groups]
+    scaled -= scaled.min(axis=1)[:, None]
+    cells = np.multiply(scaled, 1.0 / _CELL, order="C").astype(np.int64)  # >= 0: truncation is floor
+    stride = int(cells[0].max()) + 8  # classes side by side along x, never within reach
+    cells[0] += groups * stride
+    scaled[0] += groups * (stride * _CELL)
+
+    dims = cells.max(axis=1) + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
+        key = (cells[0] * dims[1] + cells[1]) * dims[2] + cells[2]
+        order = np.argsort(key)
+        sorted_key = key[order]
+        new_cell = np.empty(n, dtype=bool)
+        new_cell[0] = True
+        np.not_equal(sorted_key[1:], sorted_key[:-1], out=new_cell[1:])
+    else:  # points spread over kilometres at a small tolerance: sort the cell rows instead
+        order = np.lexsort((cells[2], cells[1], cells[0]))
+        sc = cells[:, order]
+        new_cell = np.empty(n, dtype=bool)
+        new_cell[0] = True
+        new_cell[1:] = (sc[:, 1:] != sc[:, :-1]).any(axis=0)
+    first = np.flatnonzero(new_cell)
+    n_cells = len(first)
+    cell_of = np.cumsum(new_cell) - 1  # cell of each point, in sorted order
+    q = scaled[:, order]
+    lo = np.minimum.reduceat(q, first, axis=1)
+    hi = np.maximum.reduceat(q, first, axis=1)
+    rep = q[:, first]
+
+    cell_xyz = np.ascontiguousarray(cells[:, order[first]].T, dtype=np.float64)
+    pairs = cKDTree(cell_xyz).query_pairs(2.0, p=np.inf, output_type="ndarray")
+    a, b = pairs[:, 0], pairs[:, 1]
+    gap = np.maximum(np.maximum(lo[:, a] - hi[:, b], lo[:, b] - hi[:, a]), 0.0)
+    near = _sq_norm(gap) <= 1.0
+    a, b = a[near], b[near]
+    span = np.maximum(hi[:, a] - lo[:, b], hi[:, b] - lo[:, a])
+    certain = (_sq_norm(span) <= 1.0) | (_sq_norm(rep[:, a] - rep[:, b]) <= 1.0)
+    ea, eb = a[certain], b[certain]
+    label = _components(n_cells, ea, eb)
+
+    ua, ub = a[~certain], b[~certain]
+    open_pair = label[ua] != label[ub]
+    ua, ub = ua[open_pair], ub[open_pair]
+    if len(ua):
+        counts = np.diff(np.append(first, n))
+        side = np.concatenate(
+            [
+                _points_near_box(ua, ub, first, counts, q, lo, hi),
+                _points_near_box(ub, ua, first, counts, q, lo, hi),
+            ]
+        )
+        frontier = np.unique(side)
+        close = cKDTree(np.ascontiguousarray(q[:, frontier].T)).query_pairs(1.0, output_type="ndarray")
+        pa, pb = cell_of[frontier[close[:, 0]]], cell_of[frontier[close[:, 1]]]
+        link = label[pa] != label[pb]
+        if link.any():
+            label = _components(n_cells, np.concatenate([ea, pa[link]]), np.concatenate([eb, pb[link]]))
+
+    out = np.empty(n, dtype=np.int64)
+    out[order] = label[cell_of]
+    return out
+
+
+def _sq_norm(v: np.ndarray) -> np.ndarray:
+    return v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+
+
+def _points_near_box(
+    cells: np.ndarray,
+    others: np.ndarray,
+    first: np.ndarray,
+    counts: np.ndarray,
+    q: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> np.ndarray:
+    """Sorted-order indices of the points of `cells[k]` within 1 of the box of `others[k]`."""
+    reps = counts[cells]
+    pair = np.repeat(np.arange(len(cells)), reps)
+    offset = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
+    idx = first[cells][pair] + offset
+    other = others[pair]
+    p = q[:, idx]
+    d = np.maximum(np.maximum(lo[:, other] - p, p - hi[:, other]), 0.0)
+    return idx[_sq_norm(d) <= 1.0]
+
+
+def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    graph = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n)).tocsr()
+    return connected_components(graph, directed=False)[1].astype(np.int64)
+
+
+def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -> tuple[float, np.ndarray]:
+    """(ground_height, gravity_rotation) from ground-labelled points; (nan, identity) if unknown.
+
+    A plane is fitted to the ground points within `ground_radius_m` (horizontal) of the sensor:
+    RANSAC over seeded point triples, then least squares (smallest principal axis) on the inliers,
+    twice, all on a seeded subsample of at most 4096 points. Planes tilted more than
+    `ground_max_tilt_deg` are rejected.
+    """
+    config = _DEFAULT_CONFIG if config is None else config
+    identity = np.eye(3)
+    p = np.asarray(ground_xyz, dtype=np.float64).reshape(-1, 3).T  # (3, N) rows: fast reductions
+    p = p[:, p[0] * p[0] + p[1] * p[1] <= config.ground_radius_m**2]
+    if p.shape[1] < max(config.ground_min_points, 3):
+        return float("nan"), identity
+    rng = np.random.default_rng(config.seed)
+    if p.shape[1] > _GROUND_SAMPLE:  # a seeded subsample is plenty for three plane parameters
+        p = p[:, np.sort(rng.choice(p.shape[1], size=_GROUND_SAMPLE, replace=False))]
+    tri = p[:, rng.integers(0, p.shape[1], size=(3, 128))]  # (3 xyz, 3 corners, 128 hypotheses)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], axis=0)
+    length = np.sqrt(_sq_norm(normals))
+    min_nz = math.cos(math.radians(config.ground_max_tilt_deg))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normals = normals / length * np.where(normals[2] < 0, -1.0, 1.0)
+    upright = (length > 1e-9) & (normals[2] >= min_nz)
+    if not upright.any():
+        return float("nan"), identity
+    normals, origin = normals[:, upright], tri[:, 0, upright]
+    offsets = -(normals * origin).sum(axis=0)
+    support = (np.abs(normals.T @ p + offsets[:, None]) < config.ground_inlier_m).sum(axis=1)
+    best = int(np.argmax(support))
+    n, d = normals[:, best], offsets[best]
+    for _ in range(2):
+        inl = p[:, np.abs(n @ p + d) < config.ground_inlier_m]
+        if inl.shape[1] < 3:
+            break
+        centre = inl.mean(axis=1)
+        _, vecs = np.linalg.eigh(np.cov(inl))
+        n = vecs[:, 0] * (1.0 if vecs[2, 0] >= 0 else -1.0)
+        d = -float(n @ centre)
+    if n[2] < min_nz:
+        return float("nan"), identity
+    return float(-d / n[2]), rotation_to_z(n)
+
+
+def rotation_to_z(normal: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector `normal` (z > 0) onto +z (no turn about z)."""
+    n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
+    v = np.array([n[1], -n[0], 0.0])  # n x z
+    s2 = float(v @ v)
+    if s2 < 1e-24:
+        return np.eye(3)
+    c = float(n[2])
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx * ((1.0 - c) / s2)
