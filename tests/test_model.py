@@ -245,3 +245,17 @@ def test_bad_weights_are_model_errors(tmp_path: Path) -> None:
     torch.save({"module.attention.weight_matrix": torch.zeros(16, 16)}, wrong)
     with pytest.raises(ModelError, match="do not fit"):
         load_weights(wrong)
+
+
+def test_fast_inference_equals_the_edge_form(reference: tuple[SGPRModel, dict[int, Graph]]) -> None:
+    """The per-node EdgeConv used in eval mode gives the edge form's embeddings."""
+    model = reference[0]
+    rng = np.random.default_rng(8)
+    graphs = [random_graph(rng, k) for k in (4, 30, 100, 120)] + list(reference[1].values())
+    fast = model.embed_graphs(graphs)
+    model.net.fast_inference = False
+    try:
+        exact = model.embed_graphs(graphs)
+    finally:
+        model.net.fast_inference = True
+    np.testing.assert_allclose(fast, exact, rtol=1e-5, atol=1e-4)

@@ -55,6 +55,36 @@ def graph_feature(x: torch.Tensor, k: int) -> torch.Tensor:
     return torch.cat((neighbours - centre, centre), dim=3).permute(0, 3, 1, 2)
 
 
+def gather_neighbours(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """values (B, C, N), idx (B, N, k) -> (B, N, k, C): each node's neighbours' values."""
+    batch_size, channels, num_points = values.shape
+    k = idx.shape[-1]
+    flat = (idx + torch.arange(batch_size, device=values.device).view(-1, 1, 1) * num_points).reshape(-1)
+    rows = values.transpose(1, 2).reshape(batch_size * num_points, channels)
+    return rows[flat].view(batch_size, num_points, k, channels)
+
+
+def edge_conv_eval(layer: nn.Sequential, x: torch.Tensor, k: int) -> torch.Tensor:
+    """An EdgeConv layer in eval mode without materialising the (B, 2C, N, k) edge tensor.
+
+    W [x_j - x_i; x_i] = W1 x_j + (W2 - W1) x_i, so the 1x1 convolution runs once per node, not
+    once per edge. Eval-mode BatchNorm is a per-channel affine map and LeakyReLU is increasing, so
+    the max over neighbours commutes with both: take the max of W1 x_j where the BN scale is
+    positive and the min where it is negative. Same values as the edge form up to rounding.
+    """
+    conv, bn, act = layer[0], layer[1], layer[2]
+    c_in = x.shape[1]
+    w = conv.weight[:, :, 0, 0]
+    w1, w2 = w[:, :c_in], w[:, c_in:]
+    neighbour = torch.matmul(w1, x)  # (B, C_out, N)
+    centre = torch.matmul(w2 - w1, x)  # (B, C_out, N)
+    gathered = gather_neighbours(neighbour, knn(x, k))  # (B, N, k, C_out)
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    picked = torch.where(scale >= 0, gathered.amax(dim=2), gathered.amin(dim=2))  # (B, N, C_out)
+    y = (picked + centre.transpose(1, 2) - bn.running_mean) * scale + bn.bias
+    return act(y).transpose(1, 2)
+
+
 def _edge_conv(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, kernel_size=1, bias=False),
@@ -103,6 +133,8 @@ class SGPRNet(nn.Module):
     def __init__(self, config: NetworkConfig | None = None) -> None:
         super().__init__()
         self.config = config or NetworkConfig()
+        # Eval mode uses the per-node form of EdgeConv (`edge_conv_eval`); False: the edge form.
+        self.fast_inference = True
         c = self.config
         self.attention = AttentionModule(c.filters_3)
         self.tensor_network = TensorNetworkModule(c.filters_3, c.tensor_neurons)
@@ -120,9 +152,12 @@ class SGPRNet(nn.Module):
             nn.LeakyReLU(negative_slope=0.2),
         )
 
-    def _branch(self, x: torch.Tensor, layers: tuple[nn.Module, ...]) -> torch.Tensor:
+    def _branch(self, x: torch.Tensor, layers: tuple[nn.Sequential, ...]) -> torch.Tensor:
         for layer in layers:
-            x = layer(graph_feature(x, self.config.k)).max(dim=-1)[0]
+            if self.training or not self.fast_inference:
+                x = layer(graph_feature(x, self.config.k)).max(dim=-1)[0]
+            else:
+                x = edge_conv_eval(layer, x, self.config.k)
         return x
 
     def node_features(self, xyz: torch.Tensor, onehot: torch.Tensor) -> torch.Tensor:

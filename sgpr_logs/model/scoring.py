@@ -82,6 +82,15 @@ def score_matrix(
     if block < 1:
         raise ModelError(f"block size must be positive, got {block}")
     hq, hd = _as_tensor(e_q), _as_tensor(e_d)
+    same = hq.shape == hd.shape and hq.data_ptr() == hd.data_ptr()
+    if same and order != "forward":  # one set against itself: the reverse order is the transpose
+        s = score_matrix(net, hq, hd, block=block, order="forward")
+        r = s.T
+        if order == "reverse":
+            return np.ascontiguousarray(r)
+        if order == "mean":
+            return ((s + r) * np.float32(0.5)).astype(np.float32)
+        return np.minimum(s, r) if order == "min" else np.maximum(s, r)
     out = np.empty((hq.shape[0], hd.shape[0]), dtype=np.float32)
     was_training = net.training
     net.eval()
