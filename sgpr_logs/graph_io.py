@@ -1,0 +1,171 @@
+"""Graph files: the SG-PR authors' JSON format and our own stable JSON form, read and written.
+
+Authors' format (kxhit/SG_PR `data/*.json`): `nodes` (class 0..11 per node), `centers` (x, y, z in
+metres, LiDAR frame) and `pose` (12 numbers, the 3x4 row-major pose; theirs is KITTI's cam0 pose,
+ours the LiDAR pose in the fixed frame). Their training files name the keys `nodes_1` /
+`centers_1`; both spellings are read. Their loaders ignore other keys, so we add ours
+(`point_counts`, `stamp_ns`, `ground_height`, `gravity_rotation`) beside them and a round trip
+loses nothing.
+
+Our form: `{"format": "sgpr-logs-graph", "version": 1, "classes", "centroids", "point_counts",
+"ground_height", "gravity_rotation", "stamp_ns", "pose"}` with `null` for unknown values.
+
+Files are written to a temporary name and renamed, so a crash never leaves a half-written graph.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from sgpr_logs.errors import SgprError
+from sgpr_logs.semantic_graph import SemanticGraph
+
+FORMAT_NAME = "sgpr-logs-graph"
+FORMAT_VERSION = 1
+GraphFormat = Literal["authors", "sgpr"]
+GRAPH_FORMATS: tuple[str, ...] = ("authors", "sgpr")
+
+
+class GraphFileError(SgprError):
+    """A graph file cannot be read or does not hold a valid graph."""
+
+
+def _floats(a: np.ndarray) -> list:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+def _optional_float(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def graph_to_authors(graph: SemanticGraph, *, extras: bool = True) -> dict[str, Any]:
+    """The authors' JSON document (plus our extra keys unless `extras` is False)."""
+    doc: dict[str, Any] = {
+        "nodes": graph.classes.tolist(),
+        "centers": _floats(graph.centroids.astype(np.float64)),
+    }
+    if graph.pose is not None:
+        doc["pose"] = _floats(graph.pose[:3, :4].reshape(-1))
+    if extras:
+        doc["point_counts"] = graph.point_counts.tolist()
+        doc["stamp_ns"] = graph.stamp_ns
+        doc["ground_height"] = _optional_float(graph.ground_height)
+        doc["gravity_rotation"] = _floats(graph.gravity_rotation)
+    return doc
+
+
+def graph_to_sgpr(graph: SemanticGraph) -> dict[str, Any]:
+    """Our stable JSON document."""
+    return {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "classes": graph.classes.tolist(),
+        "centroids": _floats(graph.centroids.astype(np.float64)),
+        "point_counts": graph.point_counts.tolist(),
+        "ground_height": _optional_float(graph.ground_height),
+        "gravity_rotation": _floats(graph.gravity_rotation),
+        "stamp_ns": graph.stamp_ns,
+        "pose": None if graph.pose is None else _floats(graph.pose),
+    }
+
+
+def _pose_matrix(value: Any) -> np.ndarray | None:
+    if value is None:
+        return None
+    a = np.asarray(value, dtype=np.float64).reshape(-1)
+    if a.size == 12:
+        pose = np.eye(4)
+        pose[:3, :4] = a.reshape(3, 4)
+        return pose
+    if a.size == 16:
+        return a.reshape(4, 4)
+    raise ValueError(f"pose must have 12 (3x4) or 16 (4x4) numbers, got {a.size}")
+
+
+def graph_from_document(doc: Any) -> SemanticGraph:
+    """A graph from a parsed JSON document in either format (ValueError if it is not one)."""
+    if not isinstance(doc, dict):
+        raise ValueError("a graph file holds a JSON object")
+    if doc.get("format") == FORMAT_NAME:
+        if int(doc.get("version", 0)) > FORMAT_VERSION:
+            raise ValueError(f"graph format version {doc['version']} is newer than this sgpr-logs reads")
+        classes, centroids = doc["classes"], doc["centroids"]
+    else:
+        key = "nodes" if "nodes" in doc else "nodes_1" if "nodes_1" in doc else None
+        if key is None or ("centers" + key[5:]) not in doc:
+            raise ValueError("no 'nodes' and 'centers' (authors' format) or 'format' (ours) key")
+        classes, centroids = doc[key], doc["centers" + key[5:]]
+    classes = np.asarray(classes if classes else [], dtype=np.float64)
+    if classes.size and not np.all(classes == np.round(classes)):
+        raise ValueError("node classes must be integers")
+    n = classes.size
+    centroids = np.asarray(centroids if centroids else np.zeros((0, 3)), dtype=np.float64)
+    if centroids.ndim != 2 or centroids.shape[1] != 3:
+        raise ValueError(f"centres must be a list of [x, y, z], got shape {centroids.shape}")
+    counts = doc.get("point_counts")
+    ground = doc.get("ground_height")
+    rotation = doc.get("gravity_rotation")
+    stamp = doc.get("stamp_ns")
+    return SemanticGraph(
+        classes=classes.astype(np.int64),
+        centroids=centroids,
+        point_counts=np.zeros(n, np.int64) if counts is None else np.asarray(counts, dtype=np.int64),
+        ground_height=float("nan") if ground is None else float(ground),
+        gravity_rotation=np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64),
+        stamp_ns=None if stamp is None else int(stamp),
+        pose=_pose_matrix(doc.get("pose")),
+    )
+
+
+def read_graph(path: str | Path) -> SemanticGraph:
+    """A graph file in the authors' format or ours (told apart by its keys)."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise GraphFileError(f"cannot read graph file: {exc.strerror or exc}", path=path) from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise GraphFileError(f"graph file is not JSON: {exc}", path=path) from exc
+    try:
+        return graph_from_document(doc)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise GraphFileError(f"not a semantic graph: {exc}", path=path) from exc
+
+
+def dumps_graph(graph: SemanticGraph, fmt: GraphFormat = "authors") -> str:
+    """The file text: same graph, same bytes."""
+    if fmt == "authors":
+        doc = graph_to_authors(graph)
+    elif fmt == "sgpr":
+        doc = graph_to_sgpr(graph)
+    else:
+        raise SgprError(f"unknown graph format {fmt!r}", option=f"one of {', '.join(GRAPH_FORMATS)}")
+    return json.dumps(doc, allow_nan=False) + "\n"
+
+
+def write_graph(path: str | Path, graph: SemanticGraph, fmt: GraphFormat = "authors") -> Path:
+    """Write one graph file atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    text = dumps_graph(graph, fmt)
+    write_text_atomic(path, text)
+    return path
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` via a temporary file in the same folder and an atomic rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
