@@ -105,10 +105,10 @@ def test_damaged_mcap_chunk_stops_with_warning(tmp_path, caplog):
     mid = len(data) // 2
     data[mid : mid + 64] = b"\xff" * 64
     path.write_bytes(bytes(data))
-    with caplog.at_level(logging.WARNING), open_log(path) as log:
+    with caplog.at_level(logging.WARNING), open_log(path, ReadOptions(verify_crc=True)) as log:
         scans = list(log.scans())
     assert 0 < len(scans) < 20
-    assert "damaged" in caplog.text
+    assert "CRC" in caplog.text and "damaged" in caplog.text
 
 
 def test_user_mistakes_are_one_line_errors(tmp_path):

@@ -125,3 +125,14 @@ def test_named_label_field_and_missing_one():
 def test_label_cloud_with_single_field():
     msg = cloud_msg(1, "f", {"l": np.array([5, 6], np.uint32)})
     assert decode_label_cloud(msg, "label").tolist() == [5, 6]
+
+
+def test_decoded_arrays_are_writable_copies():
+    cols = _xyz(8) | {"label": np.arange(8, dtype=np.uint32)}
+    msg = cloud_msg(1, "f", cols)  # point_step 16: x, y, z contiguous
+    out = decode_pointcloud2(msg)
+    assert out.xyz.flags.writeable and out.xyz.flags.c_contiguous
+    out.xyz[0, 0] = 123.0
+    out.labels[0] = 9
+    again = decode_pointcloud2(msg)
+    assert again.xyz[0, 0] == cols["x"][0] and again.labels[0] == 0

@@ -80,7 +80,7 @@ def _sniff(path: Path) -> bytes:
         raise LogReadError(f"cannot read the file: {exc.strerror or exc}", path=path) from None
 
 
-def _ros2_folder(path: Path) -> Container:
+def _ros2_folder(path: Path, verify_crc: bool) -> Container:
     import yaml
 
     meta_path = path / "metadata.yaml"
@@ -97,30 +97,30 @@ def _ros2_folder(path: Path) -> Container:
         present = [f for f in files if f.exists()]
         if not present:
             raise LogReadError("ROS 2 bag folder lists no .mcap file that exists", path=path)
-        return McapContainer(present, kind="ros2 bag (mcap)", path=path)
+        return McapContainer(present, kind="ros2 bag (mcap)", path=path, verify_crc=verify_crc)
     from sgpr_logs.reader.rosbags_container import RosbagsContainer
 
     return RosbagsContainer(path, kind=f"ros2 bag ({storage or 'sqlite3'})")
 
 
-def open_container(path: str | Path) -> Container:
+def open_container(path: str | Path, verify_crc: bool = False) -> Container:
     """The container for a ROS 1 `.bag`, a ROS 2 bag folder (or its metadata.yaml / .db3), or an `.mcap`."""
     p = Path(path).expanduser()
     if not p.exists():
         raise LogReadError("no such file or directory", path=p)
     if p.is_dir():
         if (p / "metadata.yaml").is_file():
-            return _ros2_folder(p)
+            return _ros2_folder(p, verify_crc)
         inside = sorted(x.name for x in p.iterdir() if x.suffix in {".mcap", ".bag", ".db3"})
         hint = f"; it holds {', '.join(inside[:5])}: pass one of those files" if inside else ""
         raise LogReadError(f"directory is not a ROS 2 bag (no metadata.yaml){hint}", path=p)
     if p.name == "metadata.yaml" or (p.suffix == ".db3" and (p.parent / "metadata.yaml").is_file()):
-        return _ros2_folder(p.parent)
+        return _ros2_folder(p.parent, verify_crc)
     head = _sniff(p)
     if head.startswith(MCAP_MAGIC):
         from sgpr_logs.reader.mcap_container import McapContainer
 
-        return McapContainer([p], kind="mcap", path=p)
+        return McapContainer([p], kind="mcap", path=p, verify_crc=verify_crc)
     if head.startswith(ROS1_MAGIC):
         if p.suffix != ".bag":
             raise LogReadError("a ROS 1 bag must have the .bag suffix to be opened", path=p)

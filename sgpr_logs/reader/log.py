@@ -40,6 +40,7 @@ class ReadOptions:
     gt_file: str | Path | None = None
     stamp_source: str = "header"  # "header": message header stamps; "log": the log's receive times
     pose_tolerance_s: float = 0.1  # a scan this far outside the pose range takes the end pose
+    verify_crc: bool = False  # check MCAP chunk CRCs (finds flipped bits; costs about one more read)
 
 
 class Log:
@@ -236,4 +237,5 @@ def open_log(path: str | Path, options: ReadOptions | None = None, *, strict: bo
 
     With `strict=False` an ambiguous role is kept in `log.role_error` (for `sgpr-logs info`).
     """
-    return Log(open_container(path), options or ReadOptions(), strict=strict)
+    options = options or ReadOptions()
+    return Log(open_container(path, verify_crc=options.verify_crc), options, strict=strict)

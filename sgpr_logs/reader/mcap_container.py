@@ -23,11 +23,9 @@ _ENCODINGS = {"cdr": "cdr", "ros1": "ros1"}
 class McapContainer:
     """One or more MCAP files read in order (a split ROS 2 bag has several)."""
 
-    def __init__(self, files: list[Path], *, kind: str, path: Path) -> None:
-        from mcap.exceptions import McapError
-        from mcap.stream_reader import StreamReader
-
+    def __init__(self, files: list[Path], *, kind: str, path: Path, verify_crc: bool = False) -> None:
         self.files = list(files)
+        self.verify_crc = verify_crc
         self.kind = kind
         self.path = path
         self._typestores: dict[str, object] = {}
@@ -36,13 +34,19 @@ class McapContainer:
         self._topics: dict[str, TopicInfo] | None = None
         self._range: tuple[int | None, int | None] = (None, None)
         for f in self.files:
-            try:
-                with f.open("rb") as fh:
-                    next(StreamReader(fh).records)
-            except (McapError, OSError, StopIteration, ValueError) as exc:
-                raise LogReadError(
-                    f"not a readable MCAP file ({exc or type(exc).__name__})", path=f
-                ) from None
+            self._check_header(f)
+
+    @staticmethod
+    def _check_header(f: Path) -> None:
+        from sgpr_logs.reader.mcap_records import MAGIC, OP_HEADER
+
+        try:
+            with f.open("rb") as fh:
+                head = fh.read(len(MAGIC) + 1)
+        except OSError as exc:
+            raise LogReadError(f"cannot read the file ({exc.strerror or exc})", path=f) from None
+        if len(head) < len(MAGIC) + 1 or head[: len(MAGIC)] != MAGIC or head[-1] != OP_HEADER:
+            raise LogReadError("not a readable MCAP file (no header record after the magic)", path=f)
 
     # -- index -----------------------------------------------------------------------------
 
@@ -135,31 +139,22 @@ class McapContainer:
             yield from self._file_messages(f, wanted)
 
     def _file_messages(self, f: Path, wanted: set[str] | None) -> Iterator[RawMessage]:
-        from mcap.records import Channel, Chunk, DataEnd, Message, Schema
-        from mcap.stream_reader import StreamReader, breakup_chunk
+        from sgpr_logs.reader.mcap_records import (
+            ChannelRecord,
+            DataEndRecord,
+            McapDamageError,
+            MessageRecord,
+            SchemaRecord,
+            scan_records,
+        )
 
-        size = f.stat().st_size
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, tuple[Channel, str, str]] = {}
+        schemas: dict[int, SchemaRecord] = {}
+        channels: dict[int, tuple[ChannelRecord, str, str]] = {}
         seen_data_end = False
-        good = 0  # end of the last record read whole
         with f.open("rb") as fh:
-            records = StreamReader(fh, emit_chunks=True, record_size_limit=1 << 32).records
-            while True:
-                try:
-                    record = next(records)
-                    # A chunk's CRC covers its uncompressed records: a flipped byte stops here.
-                    batch = (
-                        breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else (record,)
-                    )
-                except StopIteration:
-                    return
-                except Exception as exc:  # any damage (short read, bad length, CRC, zstd frame) ends it
-                    self._warn_damage(f, good, size, exc, seen_data_end)
-                    return
-                good = fh.tell()
-                for rec in batch:
-                    if isinstance(rec, Message):
+            try:
+                for rec in scan_records(fh, verify_crc=self.verify_crc):
+                    if isinstance(rec, MessageRecord):
                         entry = channels.get(rec.channel_id)
                         if entry is None:
                             continue
@@ -167,23 +162,24 @@ class McapContainer:
                         if wanted is not None and channel.topic not in wanted:
                             continue
                         yield RawMessage(channel.topic, msgtype, rec.log_time, rec.data, encoding)
-                    elif isinstance(rec, Schema):
+                    elif isinstance(rec, SchemaRecord):
                         schemas[rec.id] = rec
-                    elif isinstance(rec, Channel):
+                    elif isinstance(rec, ChannelRecord):
                         schema = schemas.get(rec.schema_id)
                         msgtype = normalize_msgtype(schema.name) if schema else ""
                         encoding = _ENCODINGS.get(rec.message_encoding, rec.message_encoding)
                         channels[rec.id] = (rec, msgtype, encoding)
                         if schema is not None and encoding in self._known:
                             self._register(schema, msgtype, encoding)
-                    elif isinstance(rec, DataEnd):
+                    elif isinstance(rec, DataEndRecord):
                         seen_data_end = True
+            except McapDamageError as exc:
+                self._warn_damage(f, exc.offset, f.stat().st_size, exc.why, seen_data_end)
 
-    def _warn_damage(self, f: Path, pos: int, size: int, exc: Exception, complete: bool) -> None:
+    def _warn_damage(self, f: Path, pos: int, size: int, what: str, complete: bool) -> None:
         if f in self._warned:
             return
         self._warned.add(f)
-        what = type(exc).__name__ if not str(exc) else f"{type(exc).__name__}: {exc}"
         if complete:
             log.warning(
                 "%s: damaged summary section after byte %d of %d (%s); all messages were read",

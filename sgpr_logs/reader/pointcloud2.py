@@ -118,6 +118,43 @@ def point_records(msg, names: list[str]) -> np.ndarray:
     return np.frombuffer(buf, dtype=dtype, count=n)
 
 
+def _xyz_view(msg) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 3) x, y, z: a strided view when they sit side by side with one type (and the same bytes
+    as one opaque (N,) field, which numpy gathers fast), else a float32 copy and None."""
+    by_name = {}
+    for f in cloud_fields(msg):
+        by_name.setdefault(f.name, f)
+    x, y, z = by_name["x"], by_name["y"], by_name["z"]
+    code = DATATYPES.get(x.datatype)
+    size = np.dtype(code).itemsize if code else 0
+    packed = (
+        code is not None
+        and x.datatype == y.datatype == z.datatype
+        and max(x.count, y.count, z.count) <= 1
+        and y.offset == x.offset + size
+        and z.offset == x.offset + 2 * size
+        and x.offset >= 0
+        and x.offset + 3 * size <= int(msg.point_step)
+    )
+    if not packed:
+        records = point_records(msg, ["x", "y", "z"])
+        xyz = np.empty((records.shape[0], 3), dtype=np.float32)
+        for i, c in enumerate("xyz"):
+            col = records[c]
+            xyz[:, i] = col[:, 0] if col.ndim > 1 else col
+        return xyz, None
+    buf, n = _point_bytes(msg)
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.float32), None
+    order = ">" if msg.is_bigendian else "<"
+    step = int(msg.point_step)
+    typed = np.dtype(
+        {"names": ["p"], "formats": [(order + code, (3,))], "offsets": [x.offset], "itemsize": step}
+    )
+    opaque = np.dtype({"names": ["p"], "formats": [f"V{3 * size}"], "offsets": [x.offset], "itemsize": step})
+    return np.frombuffer(buf, dtype=typed, count=n)["p"], np.frombuffer(buf, dtype=opaque, count=n)["p"]
+
+
 def _labels_of(records: np.ndarray, name: str) -> np.ndarray:
     values = records[name]
     if values.ndim > 1:
@@ -127,7 +164,15 @@ def _labels_of(records: np.ndarray, name: str) -> np.ndarray:
             f"label field {name!r} is {values.dtype.name}, not an integer type",
             option="--label-field",
         )
-    return values.astype(np.uint32)
+    return values
+
+
+def _gather(values: np.ndarray, keep: np.ndarray | None, dtype) -> np.ndarray:
+    """Rows `keep` (or all) as a contiguous array of `dtype`, copied once from the (strided) view."""
+    out = values if keep is None else np.compress(keep, values, axis=0)
+    if out.dtype != dtype or not out.dtype.isnative:
+        return out.astype(dtype)
+    return out if keep is not None else out.copy()  # never a view of the message buffer
 
 
 def decode_pointcloud2(
@@ -148,22 +193,27 @@ def decode_pointcloud2(
             f"the cloud has no field {label_field!r} (fields: {', '.join(sorted(names))})",
             option="--label-field",
         )
-    records = point_records(msg, ["x", "y", "z", label_field] if use_label else ["x", "y", "z"])
-    n = records.shape[0]
-    xyz = np.empty((n, 3), dtype=np.float32)
-    for i, c in enumerate("xyz"):
-        col = records[c]
-        xyz[:, i] = col[:, 0] if col.ndim > 1 else col
+    view, opaque = _xyz_view(msg)
+    n = view.shape[0]
     if use_label:
-        labels = _labels_of(records, label_field)
+        labels = _labels_of(point_records(msg, [label_field]), label_field)
     elif labels is not None and labels.shape[0] != n:
         raise LabelError(f"{labels.shape[0]} labels for a cloud of {n} points")
-    finite = np.isfinite(xyz).all(axis=1)
+    # NaN and inf propagate through the sum (inf - inf is NaN): one pass finds every bad row.
+    # (Rows whose sum overflows, |coordinate| > 1e38 in float32, are dropped too.)
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.isfinite(view[:, 0] + view[:, 1] + view[:, 2])
     dropped = int(n - np.count_nonzero(finite))
-    if dropped:
-        xyz = xyz[finite]
-        if labels is not None:
-            labels = labels[finite]
+    keep = finite if dropped else None
+    if opaque is not None:
+        rows = opaque.copy() if keep is None else np.compress(keep, opaque)
+        xyz = rows.view(view.dtype).reshape(-1, 3)
+        if xyz.dtype != np.float32 or not xyz.dtype.isnative:
+            xyz = xyz.astype(np.float32)
+    else:
+        xyz = _gather(view, keep, np.float32)
+    if labels is not None:
+        labels = _gather(labels, keep, np.uint32)
     return DecodedCloud(xyz, labels, dropped, str(msg.header.frame_id).lstrip("/"), header_stamp_ns(msg))
 
 
@@ -176,7 +226,7 @@ def decode_label_cloud(msg, label_field: str) -> np.ndarray:
             f"the label cloud has no field {label_field!r} (fields: {', '.join(names)})",
             option="--label-field",
         )
-    return _labels_of(point_records(msg, [field]), field)
+    return _labels_of(point_records(msg, [field]), field).astype(np.uint32)
 
 
 def point_count(msg) -> int:

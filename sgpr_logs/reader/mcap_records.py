@@ -1,0 +1,195 @@
+"""A zero-copy MCAP record scanner: schemas, channels and messages in file order.
+
+The `mcap` package's stream reader copies every message twice (chunk stream, then record);
+for 4 MB LiDAR clouds that costs as much as reading the file. Here a chunk is read (or
+decompressed) once and its messages are memoryview slices of that buffer. Anything that does
+not parse (a short read, a length past the end, a bad zstd frame, a CRC mismatch when asked)
+raises McapDamageError with the offset of the last whole record.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import BinaryIO
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = (
+    0x01,
+    0x02,
+    0x03,
+    0x04,
+    0x05,
+    0x06,
+    0x0F,
+)
+_OP_LEN = struct.Struct("<BQ")
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK = struct.Struct("<QQQI")
+
+
+class McapDamageError(Exception):
+    """The file stops parsing; `offset` is where the last whole record ended."""
+
+    def __init__(self, offset: int, why: str) -> None:
+        super().__init__(why)
+        self.offset = offset
+        self.why = why
+
+
+@dataclass(frozen=True)
+class SchemaRecord:
+    id: int
+    name: str
+    encoding: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class ChannelRecord:
+    id: int
+    schema_id: int
+    topic: str
+    message_encoding: str
+
+
+@dataclass(frozen=True)
+class MessageRecord:
+    channel_id: int
+    log_time: int
+    data: memoryview
+
+
+@dataclass(frozen=True)
+class DataEndRecord:
+    pass
+
+
+def _string(buf, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    return bytes(buf[pos : pos + n]).decode("utf-8", errors="replace"), pos + n
+
+
+def _schema(body) -> SchemaRecord:
+    (sid,) = _U16.unpack_from(body, 0)
+    name, pos = _string(body, 2)
+    encoding, pos = _string(body, pos)
+    (n,) = _U32.unpack_from(body, pos)
+    return SchemaRecord(sid, name, encoding, bytes(body[pos + 4 : pos + 4 + n]))
+
+
+def _channel(body) -> ChannelRecord:
+    cid, schema_id = struct.unpack_from("<HH", body, 0)
+    topic, pos = _string(body, 4)
+    encoding, _ = _string(body, pos)
+    return ChannelRecord(cid, schema_id, topic, encoding)
+
+
+def _message(body: memoryview) -> MessageRecord:
+    cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
+    return MessageRecord(cid, log_time, body[_MSG.size :])
+
+
+@functools.cache
+def _zstd():
+    import zstandard
+
+    return zstandard.ZstdDecompressor()
+
+
+def _decompress(compression: str, data: memoryview, size: int) -> memoryview:
+    if compression == "":
+        return data
+    if compression == "zstd":
+        return memoryview(_zstd().decompress(data, max_output_size=size))
+    if compression == "lz4":
+        import lz4.frame
+
+        return memoryview(lz4.frame.decompress(bytes(data)))
+    raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
+    (
+        _start,
+        _end,
+        size,
+        crc,
+    ) = _CHUNK.unpack_from(body, 0)
+    compression, pos = _string(body, _CHUNK.size)
+    (n,) = struct.unpack_from("<Q", body, pos)
+    pos += 8
+    if pos + n > len(body):
+        raise ValueError("chunk records run past the chunk")
+    data = _decompress(compression, body[pos : pos + n], size)
+    if len(data) != size:
+        raise ValueError(f"chunk holds {len(data)} bytes, its header says {size}")
+    if verify_crc and crc and zlib.crc32(data) != crc:
+        raise ValueError("chunk CRC mismatch")
+    out = []
+    i = 0
+    while i < size:
+        op, length = _OP_LEN.unpack_from(data, i)
+        i += _OP_LEN.size
+        if i + length > size:
+            raise ValueError("a record runs past the end of its chunk")
+        rec = data[i : i + length]
+        i += length
+        if op == OP_MESSAGE:
+            out.append(_message(rec))
+        elif op == OP_CHANNEL:
+            out.append(_channel(rec))
+        elif op == OP_SCHEMA:
+            out.append(_schema(rec))
+    return out
+
+
+def scan_records(fh: BinaryIO, verify_crc: bool = False) -> Iterator:
+    """Schema, Channel, Message and DataEnd records in file order; McapDamageError where parsing stops."""
+    size = os.fstat(fh.fileno()).st_size
+    if fh.read(len(MAGIC)) != MAGIC:
+        raise McapDamageError(0, "no MCAP magic at the start")
+    good = len(MAGIC)
+    while True:
+        head = fh.read(_OP_LEN.size)
+        if not head:
+            raise McapDamageError(good, "the file ends before its footer")
+        if len(head) < _OP_LEN.size:
+            raise McapDamageError(good, "the file ends inside a record header")
+        op, length = _OP_LEN.unpack(head)
+        if op in (OP_CHUNK, OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):
+            body = fh.read(length)
+            if len(body) < length:
+                raise McapDamageError(good, f"the file ends inside a record of {length} bytes")
+            view = memoryview(body)
+            try:
+                if op == OP_CHUNK:
+                    batch = _chunk_records(view, verify_crc)
+                elif op == OP_MESSAGE:
+                    batch = [_message(view)]
+                elif op == OP_CHANNEL:
+                    batch = [_channel(view)]
+                else:
+                    batch = [_schema(view)]
+            except (struct.error, ValueError, MemoryError) as exc:
+                raise McapDamageError(good, str(exc) or type(exc).__name__) from None
+            except Exception as exc:  # zstd / lz4 errors have their own classes
+                raise McapDamageError(good, f"{type(exc).__name__}: {exc}") from None
+            good += _OP_LEN.size + length
+            yield from batch
+        elif op == OP_FOOTER:
+            return
+        else:
+            if good + _OP_LEN.size + length > size:
+                raise McapDamageError(good, f"the file ends inside a record of {length} bytes")
+            fh.seek(length, 1)
+            good += _OP_LEN.size + length
+            if op == OP_DATA_END:
+                yield DataEndRecord()
