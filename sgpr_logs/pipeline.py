@@ -287,9 +287,9 @@ def _collect_keyframes(
             pending.clear()
 
     progress.start("read", total)
-    scans = iter(stages.posed_scans(the_log))
     n_scans = 0
     try:
+        scans = _named_pose_errors(stages.posed_scans(the_log), path, cloud_topic)
         while True:
             with timer("read"):
                 ps = next(scans, None)
@@ -336,6 +336,21 @@ def _collect_keyframes(
             option="--pose-topic or --pose-file",
         )
     return kfs, fixed_frame, cloud_topic
+
+
+def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
+    """Pose errors name the cloud topic whose scans could not be placed, when they name no topic."""
+    try:
+        yield from scans
+    except PoseError as exc:
+        if exc.topic:
+            raise
+        raise PoseError(
+            f"its clouds cannot be placed: {exc.message}",
+            path=exc.path or path,
+            topic=cloud_topic,
+            option=exc.option or "--pose-topic or --pose-file",
+        ) from None
 
 
 def _scan_count(the_log) -> int | None:

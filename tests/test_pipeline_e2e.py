@@ -1,0 +1,153 @@
+"""`sgpr-logs detect` with the real reader, keyframer, graph builder and model on a simulated log."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from reader_log_fixtures import sim_messages, write_log
+
+from sgpr_logs.errors import LabelError, PoseError, SgprError
+
+REPO = Path(__file__).resolve().parents[1]
+AUTHORS = REPO.parent / "shared" / "data" / "sgpr_reference" / "model.pth"
+
+
+def _weights() -> str | None:
+    """The shipped model when it exists, else the authors' weights from the shared fixtures."""
+    from sgpr_logs.model.weights import load_weights
+
+    try:
+        load_weights(None)
+        return None
+    except SgprError:
+        if AUTHORS.is_file():
+            return str(AUTHORS)
+    pytest.skip("neither the shipped model nor the authors' weights are available")
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory) -> Path:
+    from typer.testing import CliRunner
+
+    from sgpr_logs.cli.app import app
+
+    path = tmp_path_factory.mktemp("sim") / "drive.mcap"
+    res = CliRunner().invoke(
+        app,
+        [
+            "simulate",
+            "-o",
+            str(path),
+            "--seed",
+            "3901",
+            "--length",
+            "260",
+            "--beams",
+            "16",
+            "--columns",
+            "256",
+            "--rate",
+            "5",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    return path
+
+
+def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> None:
+    from mcap.reader import make_reader
+    from typer.testing import CliRunner
+
+    from sgpr_logs.cli.app import app
+    from sgpr_logs.writers.csv_tables import read_candidates
+    from sgpr_logs.writers.g2o import read_g2o
+    from sgpr_logs.writers.mcap_channels import TOPIC_CANDIDATES
+
+    before = sim_log.read_bytes()
+    args = [
+        "detect",
+        str(sim_log),
+        "--all-queries",
+        "--time-window",
+        "10",
+        "--distance-window",
+        "20",
+        "--with-input",
+    ]
+    w = _weights()
+    if w is not None:
+        args += ["--weights", w]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "keyframes" in res.output and "F1-max" in res.output
+    out = sim_log.parent / "drive.sgpr"
+    assert sim_log.read_bytes() == before
+    for name in (
+        "loop_candidates.csv",
+        "keyframes.csv",
+        "posegraph.g2o",
+        "loops.mcap",
+        "config.yaml",
+        "evaluation/summary.json",
+        "evaluation/pr_curve.png",
+        "evaluation/trajectory_loops.png",
+    ):
+        assert (out / name).is_file(), name
+    cand = read_candidates(out / "loop_candidates.csv")
+    kf = np.genfromtxt(out / "keyframes.csv", delimiter=",", names=True)
+    assert len(kf) > 20 and len(cand) > 0 and cand["query_index"].is_unique
+    # The simulated log carries ground truth: keyframes.csv has it and the evaluation ran.
+    assert "gt_x" in kf.dtype.names
+    summary = json.loads((out / "evaluation" / "summary.json").read_text())
+    assert summary["keyframes"] == len(kf) and 0.0 <= summary["retrieval"]["f1_max"] <= 1.0
+    # loops.mcap: every channel has a schema, every message decodes, candidate count = CSV rows.
+    with open(out / "loops.mcap", "rb") as f:
+        reader = make_reader(f)
+        summ = reader.get_summary()
+        assert all(ch.schema_id in summ.schemas for ch in summ.channels.values())
+        n = 0
+        for _, channel, message in reader.iter_messages():
+            payload = json.loads(message.data)
+            n += channel.topic == TOPIC_CANDIDATES
+            assert isinstance(payload, dict)
+    assert n == len(cand)
+    # --with-input: a copy of the log with every input topic plus the result channels.
+    with open(out / "drive.with_loops.mcap", "rb") as f, open(sim_log, "rb") as g:
+        topics_copy = {c.topic for c in make_reader(f).get_summary().channels.values()}
+        topics_in = {c.topic for c in make_reader(g).get_summary().channels.values()}
+    assert topics_in < topics_copy and "/sgpr/scene" in topics_copy
+    g = read_g2o(out / "posegraph.g2o")
+    assert len(g.vertices) == len(kf)
+    assert len(g.edges) == len(kf) - 1 + int(cand["accepted"].sum())
+
+
+def test_with_input_rejects_a_bag(tmp_path: Path) -> None:
+    from sgpr_logs.pipeline import run_detection
+
+    bag = write_log(tmp_path / "drive.bag", "ros1", sim_messages(n_scans=3))
+    with pytest.raises(SgprError, match="--with-input"):
+        run_detection(bag, with_input=True, write=False)
+
+
+def test_real_log_without_labels(tmp_path: Path) -> None:
+    from sgpr_logs.pipeline import detect
+
+    log = write_log(tmp_path / "nolabels.mcap", "mcap", sim_messages(n_scans=5, with_labels=False))
+    with pytest.raises(LabelError) as err:
+        detect(log, write=False, weights=_weights())
+    text = err.value.one_line()
+    assert "nolabels.mcap" in text and "/lidar/points" in text and "--label" in text
+
+
+def test_real_log_without_poses(tmp_path: Path) -> None:
+    from sgpr_logs.pipeline import detect
+
+    msgs = [m for m in sim_messages(n_scans=5) if m.topic == "/lidar/points"]
+    log = write_log(tmp_path / "noposes.mcap", "mcap", msgs)
+    with pytest.raises(PoseError) as err:
+        detect(log, write=False, weights=_weights())
+    text = err.value.one_line()
+    assert "noposes.mcap" in text and "/lidar/points" in text and "--pose" in text and "\n" not in text
