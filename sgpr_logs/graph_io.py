@@ -11,20 +11,26 @@ Our form: `{"format": "sgpr-logs-graph", "version": 1, "classes", "centroids", "
 "ground_height", "gravity_rotation", "stamp_ns", "pose"}` with `null` for unknown values.
 
 Files are written to a temporary name and renamed, so a crash never leaves a half-written graph.
+`write_keyframe_graphs` writes a folder of them, one per keyframe, with an index CSV.
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import os
 import tempfile
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from sgpr_logs.errors import SgprError
+from sgpr_logs.errors import LabelError, SgprError
+from sgpr_logs.records import PosedScan
 from sgpr_logs.semantic_graph import SemanticGraph
 
 FORMAT_NAME = "sgpr-logs-graph"
@@ -169,3 +175,70 @@ def write_text_atomic(path: Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+INDEX_NAME = "index.csv"
+INDEX_COLUMNS: tuple[str, ...] = ("keyframe", "stamp_ns", "file", "node_count", "scan_index")
+
+
+def graph_file_name(keyframe: int, stamp_ns: int) -> str:
+    """`<keyframe index, 6 digits>_<stamp ns>.json`: sorts by keyframe, names the scan's time."""
+    return f"{keyframe:06d}_{stamp_ns}.json"
+
+
+@dataclass(frozen=True)
+class GraphFolder:
+    """What `write_keyframe_graphs` wrote."""
+
+    folder: Path
+    index: Path
+    keyframes: int
+    scans: int
+
+
+def write_keyframe_graphs(
+    scans: Iterable[PosedScan],
+    folder: str | Path,
+    is_keyframe: Callable[[PosedScan], Any],
+    graph_of: Callable[[Any, Any], SemanticGraph],
+    fmt: GraphFormat = "authors",
+    progress: Callable[[int], None] | None = None,
+    source: str | Path | None = None,
+) -> GraphFolder:
+    """One graph file per keyframe of a posed-scan stream, plus `index.csv`; clouds are dropped.
+
+    `is_keyframe(ps)` decides (a `Keyframer`); its truthy result may carry `.index` (the keyframe
+    index), else keyframes are counted here. `graph_of(xyz, labels)` builds the graph. The index
+    is written last, so a folder with an index is complete. `source` (the log) names errors.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rows: list[tuple] = []
+    n_scans = 0
+    for ps in scans:
+        n_scans += 1
+        kf = is_keyframe(ps)
+        if not kf:
+            continue
+        scan = ps.scan
+        if scan.labels is None:
+            raise LabelError(
+                "the clouds carry no per-point labels; graphs need them",
+                path=source,
+                topic=scan.topic or None,
+                option="--label-field or --label-topic",
+            )
+        index = int(getattr(kf, "index", len(rows)))
+        graph = graph_of(scan.xyz, scan.labels).with_meta(stamp_ns=scan.stamp_ns, pose=ps.pose)
+        name = graph_file_name(index, scan.stamp_ns)
+        write_graph(folder / name, graph, fmt)
+        rows.append((index, scan.stamp_ns, name, graph.num_nodes, int(getattr(kf, "scan_index", scan.index))))
+        if progress is not None:
+            progress(len(rows))
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(INDEX_COLUMNS)
+    writer.writerows(rows)
+    index_path = folder / INDEX_NAME
+    write_text_atomic(index_path, text.getvalue())
+    return GraphFolder(folder, index_path, len(rows), n_scans)

@@ -109,3 +109,107 @@ def test_bad_files_are_typed_errors_naming_the_file(tmp_path: Path, text: str):
 def test_missing_file(tmp_path: Path):
     with pytest.raises(GraphFileError, match="cannot read"):
         read_graph(tmp_path / "nope.json")
+
+
+# -- a folder of keyframe graphs, and `sgpr-logs graphs` ------------------------------------------
+
+
+def street_cloud(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Three poles and a wall beside a road, in the LiDAR frame."""
+    a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    parts, labels = [], []
+    for x in (4.0, 9.0, 14.0):
+        ring = np.stack([x + 0.05 * np.cos(a), 3 + 0.05 * np.sin(a)], axis=1)
+        parts.append(
+            np.concatenate([np.column_stack([ring, np.full(8, z)]) for z in np.arange(-1.7, 1.3, 0.05)])
+        )
+        labels.append(np.full(len(parts[-1]), 80))
+    gx, gz = np.meshgrid(np.arange(-10, 10, 0.25), np.arange(-1.7, 3, 0.25))
+    parts.append(np.column_stack([gx.ravel(), np.full(gx.size, -8.0), gz.ravel()]))
+    labels.append(np.full(gx.size, 50))
+    road = rng.uniform(-15, 15, (3000, 3)) * [1, 1, 0] + [0, 0, -1.8]
+    parts.append(road)
+    labels.append(np.full(len(road), 40))
+    return np.concatenate(parts).astype(np.float32), np.concatenate(labels).astype(np.uint32)
+
+
+def street_log(path: Path, n_scans: int = 10, with_labels: bool = True) -> Path:
+    from reader_log_fixtures import PC2, sim_messages, write_log, xyz_label_cloud
+
+    rng = np.random.default_rng(0)
+    msgs = sim_messages(n_scans=n_scans, with_labels=with_labels)
+    for m in msgs:
+        if m.topic == "/lidar/points":
+            stamp = m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
+            xyz, labels = street_cloud(rng)
+            m.msg = xyz_label_cloud(stamp, "lidar", xyz, labels if with_labels else None)
+            assert m.msgtype == PC2
+    return write_log(path, "mcap", msgs)
+
+
+def test_sgpr_logs_graphs_command(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from sgpr_logs.cli.app import app
+
+    log = street_log(tmp_path / "drive.mcap")
+    out = tmp_path / "graphs"
+    res = CliRunner().invoke(app, ["graphs", str(log), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    lines = (out / "index.csv").read_text().splitlines()
+    assert lines[0] == "keyframe,stamp_ns,file,node_count,scan_index"
+    rows = [line.split(",") for line in lines[1:]]
+    assert len(rows) >= 4  # 0.5 m per scan, a keyframe per metre: every other scan
+    assert [int(r[0]) for r in rows] == list(range(len(rows)))
+    assert [int(r[4]) for r in rows] == list(range(0, 2 * len(rows), 2))
+    files = sorted(p.name for p in out.glob("*.json"))
+    assert files == sorted(r[2] for r in rows)
+    for keyframe, stamp, name, nodes, _ in rows:
+        assert name == f"{int(keyframe):06d}_{stamp}.json"
+        doc = json.loads((out / name).read_text())
+        assert list(doc)[:3] == ["nodes", "centers", "pose"]
+        g = read_graph(out / name)
+        assert g.num_nodes == int(nodes) == 4  # three poles, one wall
+        assert sorted(g.classes.tolist()) == [5, 10, 10, 10]
+        assert g.stamp_ns == int(stamp) and g.ground_height == pytest.approx(-1.8, abs=0.01)
+    assert f"{len(rows)} graphs" in res.output
+    # the same log gives the same bytes
+    res2 = CliRunner().invoke(
+        app, ["graphs", str(log), "-o", str(tmp_path / "again"), "--format", "sgpr", "-q"]
+    )
+    assert res2.exit_code == 0, res2.output
+    assert (tmp_path / "again" / "index.csv").read_text() == (out / "index.csv").read_text()
+    first = rows[0][2]
+    assert json.loads((tmp_path / "again" / first).read_text())["format"] == "sgpr-logs-graph"
+
+
+def test_graphs_command_options_and_errors(tmp_path: Path):
+    from sgpr_logs.cli import main
+
+    log = street_log(tmp_path / "drive.mcap", n_scans=6)
+    out = tmp_path / "every"
+    main_args = ["graphs", str(log), "-o", str(out), "--keyframe-distance", "0.1", "-q"]
+    with pytest.raises(SystemExit) as done:
+        main(main_args)
+    assert done.value.code in (0, None)
+    assert len((out / "index.csv").read_text().splitlines()) == 1 + 6
+
+    bare = street_log(tmp_path / "bare.mcap", n_scans=3, with_labels=False)
+    with pytest.raises(SystemExit) as failed:
+        main(["graphs", str(bare), "-o", str(tmp_path / "x")])
+    assert failed.value.code == 2
+    with pytest.raises(SystemExit) as bad_map:
+        main(["graphs", str(log), "--label-map", "klingon"])
+    assert bad_map.value.code == 2
+
+
+def test_label_error_names_log_topic_and_option(tmp_path: Path):
+    from sgpr_logs.errors import LabelError
+    from sgpr_logs.graph_io import write_keyframe_graphs
+    from sgpr_logs.records import PosedScan, Scan
+
+    scans = [PosedScan(Scan(5, "lidar", np.zeros((3, 3), np.float32), None, topic="/points"), np.eye(4))]
+    with pytest.raises(LabelError) as err:
+        write_keyframe_graphs(scans, tmp_path, lambda ps: True, lambda xyz, labels: None, source="drive.mcap")
+    text = err.value.one_line()
+    assert "drive.mcap" in text and "/points" in text and "--label" in text
