@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from reader_log_fixtures import FORMATS, PC2, TS2, Msg, sim_messages, suffix, write_log, xyz_label_cloud
 
-from sgpr_logs.errors import LogReadError, MessageDecodeError
+from sgpr_logs.errors import LogReadError, MessageDecodeError, TopicError
 from sgpr_logs.reader import ReadOptions, open_log
+from sgpr_logs.sync import posed_scans
 
 T0 = 1_700_000_000_000_000_000
 
@@ -131,13 +132,25 @@ def test_user_mistakes_are_one_line_errors(tmp_path):
         open_log(bad_mcap)
 
 
-def test_truncated_ros1_bag_is_a_clear_error(tmp_path):
-    path = write_log(tmp_path / "log.bag", "ros1", sim_messages(n_scans=3))
+def test_truncated_ros1_bag_is_read_linearly_up_to_the_damage(tmp_path, caplog):
+    msgs = sim_messages(n_scans=12, points=2000)
+    path = write_log(tmp_path / "log.bag", "ros1", msgs)
+    data = path.read_bytes()
     cut = tmp_path / "cut.bag"
-    cut.write_bytes(path.read_bytes()[:3000])
-    with pytest.raises(LogReadError, match="reindex") as err:
-        open_log(cut)
-    assert "\n" not in str(err.value)
+    cut.write_bytes(data[: len(data) * 6 // 10])
+    with caplog.at_level(logging.WARNING), open_log(cut) as log:
+        assert log.kind.startswith("ros1 bag (no index")
+        scans = list(log.scans())
+        posed = list(posed_scans(log))
+    assert 3 <= len(scans) < 12 and len(posed) >= 2
+    clouds = [m.msg for m in msgs if m.topic == "/lidar/points"]
+    first_x = np.frombuffer(bytes(clouds[len(scans) - 1].data), "<f4")[:20:5]
+    np.testing.assert_array_equal(scans[-1].xyz[:4, 0], first_x)
+    assert "stops after byte" in caplog.text and "reading the bag linearly" in caplog.text
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"#ROSBAG V2.0\n" + b"\xff" * 100)
+    with pytest.raises(TopicError):
+        open_log(junk)
 
 
 def test_unsupported_message_encoding_is_decode_error(tmp_path):

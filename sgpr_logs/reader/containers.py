@@ -124,9 +124,14 @@ def open_container(path: str | Path, verify_crc: bool = False) -> Container:
     if head.startswith(ROS1_MAGIC):
         if p.suffix != ".bag":
             raise LogReadError("a ROS 1 bag must have the .bag suffix to be opened", path=p)
+        from sgpr_logs.reader.ros1_linear import Ros1LinearContainer
         from sgpr_logs.reader.rosbags_container import RosbagsContainer
 
-        return RosbagsContainer(p, kind="ros1 bag")
+        try:
+            return RosbagsContainer(p, kind="ros1 bag")
+        except LogReadError as exc:
+            log.warning("%s: %s; reading the bag linearly instead", p, exc.message)
+            return Ros1LinearContainer(p)
     if p.suffix == ".db3":
         raise LogReadError("a .db3 file needs the metadata.yaml of its ROS 2 bag folder beside it", path=p)
     if not head:

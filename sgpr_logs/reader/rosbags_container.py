@@ -29,10 +29,7 @@ class RosbagsContainer:
         try:
             self._reader.open()
         except (AnyReaderError, OSError, ValueError, KeyError) as exc:
-            hint = (
-                "; a truncated ROS 1 bag can be repaired with `rosbag reindex`" if kind == "ros1 bag" else ""
-            )
-            raise LogReadError(f"cannot open the bag ({exc}){hint}", path=path) from None
+            raise LogReadError(f"cannot open the bag ({exc})", path=path) from None
         except Exception as exc:  # sqlite3 and struct errors of a damaged file
             raise LogReadError(f"cannot open the bag ({type(exc).__name__}: {exc})", path=path) from None
         self._encoding = "cdr" if self._reader.is2 else "ros1"

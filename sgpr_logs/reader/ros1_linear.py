@@ -1,0 +1,226 @@
+"""ROS 1 bags read front to back without their index: what a recorder that crashed leaves.
+
+rosbags needs the index at the end of the file; a bag cut short has none. Its records
+(connections, chunks of messages) still parse one after another, so this reader yields every
+message before the damage and warns once where it stopped, as `rosbag reindex` would recover.
+"""
+
+from __future__ import annotations
+
+import bz2
+import contextlib
+import logging
+import struct
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import BinaryIO
+
+from sgpr_logs.errors import LogReadError, MessageDecodeError
+from sgpr_logs.reader.containers import ROS1_MAGIC, RawMessage, TopicInfo, normalize_msgtype
+
+log = logging.getLogger(__name__)
+
+OP_MSG_DATA, OP_BAG_HEADER, OP_CHUNK, OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
+_U32 = struct.Struct("<I")
+
+
+class BagDamageError(Exception):
+    def __init__(self, offset: int, why: str) -> None:
+        super().__init__(why)
+        self.offset, self.why = offset, why
+
+
+def _fields(buf: memoryview) -> dict[str, memoryview]:
+    out: dict[str, memoryview] = {}
+    i = 0
+    while i < len(buf):
+        (n,) = _U32.unpack_from(buf, i)
+        i += 4
+        if i + n > len(buf):
+            raise ValueError("a header field runs past its header")
+        item = buf[i : i + n]
+        i += n
+        eq = bytes(item[:64]).find(b"=")
+        if eq < 0:
+            raise ValueError("a header field without '='")
+        out[bytes(item[:eq]).decode("ascii", errors="replace")] = item[eq + 1 :]
+    return out
+
+
+def _records(buf: memoryview) -> Iterator[tuple[dict[str, memoryview], memoryview, int]]:
+    """(header fields, data, end offset) of each record in a buffer; ValueError when one is cut."""
+    i = 0
+    while i < len(buf):
+        if i + 4 > len(buf):
+            raise ValueError("a record header length is cut")
+        (hlen,) = _U32.unpack_from(buf, i)
+        if i + 8 + hlen > len(buf):
+            raise ValueError("a record header is cut")
+        header = _fields(buf[i + 4 : i + 4 + hlen])
+        (dlen,) = _U32.unpack_from(buf, i + 4 + hlen)
+        start = i + 8 + hlen
+        if start + dlen > len(buf):
+            raise ValueError("a record's data is cut")
+        i = start + dlen
+        yield header, buf[start:i], i
+
+
+def _read_record(fh: BinaryIO, size: int) -> tuple[dict[str, memoryview], memoryview, bool] | None:
+    """The next top-level record and whether it is whole, None at the end; ValueError when the file
+    ends inside it (an uncompressed chunk cut short is returned as far as it goes)."""
+    head = fh.read(4)
+    if not head:
+        return None
+    if len(head) < 4:
+        raise ValueError("the file ends inside a record")
+    (hlen,) = _U32.unpack(head)
+    if fh.tell() + hlen + 4 > size:
+        raise ValueError("the file ends inside a record header")
+    header = _fields(memoryview(fh.read(hlen)))
+    (dlen,) = _U32.unpack(fh.read(4))
+    op = header.get("op")
+    if op is not None and op[0] in (OP_CHUNK, OP_CONNECTION, OP_MSG_DATA):
+        data = fh.read(dlen)
+        if len(data) < dlen:
+            if op[0] == OP_CHUNK and bytes(header.get("compression", b"none")) == b"none":
+                return header, memoryview(data), False
+            raise ValueError("the file ends inside a chunk")
+        return header, memoryview(data), True
+    if fh.tell() + dlen > size:
+        raise ValueError("the file ends inside a record")
+    fh.seek(dlen, 1)
+    return header, memoryview(b""), True
+
+
+def _decompress(header: dict[str, memoryview], data: memoryview) -> memoryview:
+    compression = bytes(header.get("compression", b"none")).decode()
+    if compression == "none":
+        return data
+    if compression == "bz2":
+        return memoryview(bz2.decompress(data))
+    if compression == "lz4":
+        import lz4.frame
+
+        return memoryview(lz4.frame.decompress(bytes(data)))
+    raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+class Ros1LinearContainer:
+    """A ROS 1 bag without a usable index, read as a stream of records."""
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.typesys import Stores, get_typestore
+
+        self.path = path
+        self.kind = "ros1 bag (no index: read linearly)"
+        self._store = get_typestore(Stores.EMPTY)
+        self._warned = False
+        self._topics: dict[str, TopicInfo] | None = None
+        with path.open("rb") as fh:
+            if fh.read(len(ROS1_MAGIC) + 1) != ROS1_MAGIC + b"\n":
+                raise LogReadError("not a ROS 1 bag", path=path)
+
+    def _stream(self) -> Iterator[tuple[str, str, int, memoryview]]:
+        """(topic, msgtype, stamp_ns, data) of every message, file order."""
+        conns: dict[int, tuple[str, str]] = {}
+        size = self.path.stat().st_size
+        good = len(ROS1_MAGIC) + 1
+        with self.path.open("rb") as fh:
+            fh.seek(good)
+            while True:
+                try:
+                    rec = _read_record(fh, size)
+                    if rec is None:
+                        return
+                    header, data, whole = rec
+                    op = header["op"][0]
+                    if not whole:  # an uncompressed chunk cut short: the records that fit
+                        inner = []
+                        with contextlib.suppress(ValueError, struct.error):
+                            inner.extend(_records(data))  # keeps the records read before the cut
+                        yield from self._messages_of(inner, conns)
+                        self._damage(good, size, "the file ends inside a chunk; read its whole records")
+                        return
+                    inner = list(_records(_decompress(header, data))) if op == OP_CHUNK else []
+                    if op in (OP_CONNECTION, OP_MSG_DATA):
+                        inner = [(header, data, 0)]
+                except (ValueError, KeyError, IndexError, struct.error, OSError, EOFError) as exc:
+                    self._damage(good, size, str(exc))
+                    return
+                except Exception as exc:  # bz2 / lz4 errors of a damaged chunk
+                    self._damage(good, size, f"{type(exc).__name__}: {exc}")
+                    return
+                good = fh.tell()
+                yield from self._messages_of(inner, conns)
+
+    def _messages_of(self, records, conns) -> Iterator[tuple[str, str, int, memoryview]]:
+        for h, d, _ in records:
+            kind = h["op"][0]
+            if kind == OP_CONNECTION:
+                self._connection(h, d, conns)
+            elif kind == OP_MSG_DATA:
+                (cid,) = _U32.unpack(h["conn"])
+                sec, nsec = struct.unpack("<II", h["time"])
+                if cid in conns:
+                    topic, msgtype = conns[cid]
+                    yield topic, msgtype, sec * 1_000_000_000 + nsec, d
+
+    def _connection(self, header, data, conns) -> None:
+        from rosbags.typesys import TypesysError, get_types_from_msg
+
+        (cid,) = _U32.unpack(header["conn"])
+        fields = _fields(data)
+        topic = bytes(header["topic"]).decode()
+        msgtype = normalize_msgtype(bytes(fields["type"]).decode())
+        conns[cid] = (topic, msgtype)
+        if msgtype not in self._store.fielddefs:
+            try:
+                types = get_types_from_msg(bytes(fields["message_definition"]).decode(), msgtype)
+                self._store.register({k: v for k, v in types.items() if k not in self._store.fielddefs})
+            except (TypesysError, KeyError, ValueError) as exc:
+                log.warning("%s: cannot parse the definition of %s (%s)", self.path, msgtype, exc)
+
+    def _damage(self, offset: int, size: int, why: str) -> None:
+        if not self._warned:
+            self._warned = True
+            log.warning(
+                "%s: bag has no index and stops after byte %d of %d (%s); read the messages before it",
+                self.path,
+                offset,
+                size,
+                why,
+            )
+
+    def topics(self) -> dict[str, TopicInfo]:
+        if self._topics is None:
+            acc: dict[str, list] = {}
+            for topic, msgtype, stamp, _ in self._stream():
+                e = acc.setdefault(topic, [msgtype, 0, stamp, stamp])
+                e[1] += 1
+                e[2], e[3] = min(e[2], stamp), max(e[3], stamp)
+            self._topics = {t: TopicInfo(t, e[0], e[1], e[2], e[3]) for t, e in sorted(acc.items())}
+        return self._topics
+
+    def time_range(self) -> tuple[int | None, int | None]:
+        infos = list(self.topics().values())
+        if not infos:
+            return (None, None)
+        return (min(i.first_ns for i in infos), max(i.last_ns for i in infos))
+
+    def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
+        wanted = set(topics)
+        for topic, msgtype, stamp, data in self._stream():
+            if topic in wanted:
+                yield RawMessage(topic, msgtype, stamp, data, "ros1")
+
+    def decode(self, raw: RawMessage) -> object:
+        from rosbags.serde import SerdeError
+
+        if raw.msgtype not in self._store.fielddefs:
+            raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
+        try:
+            return self._store.deserialize_ros1(raw.data, raw.msgtype)
+        except (SerdeError, ValueError, IndexError, KeyError) as exc:
+            raise MessageDecodeError(
+                f"cannot decode {raw.msgtype}: {exc}", path=self.path, topic=raw.topic
+            ) from None
