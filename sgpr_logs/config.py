@@ -41,6 +41,7 @@ class DetectConfig:
     weights: str | None = None
     score_order: str | None = None  # None: the model's own pair order (see the model section)
     block_size: int = 512
+    workers: int = 2  # threads building graphs while the log is read (1: all in one thread)
     # Geometric verification of candidates (relative pose from the two graphs).
     geometry_check: bool = True
     geometry_mode: str = "2d"
@@ -96,6 +97,7 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
         "distance_window_m": (int, float),
         "nms_radius_m": (int, float),
         "block_size": (int,),
+        "workers": (int,),
         "geometry_check": (bool,),
         "geometry_mode": (str,),
         "geometry_min_inliers": (int,),
@@ -151,6 +153,7 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
         path,
     )
     _check(cfg.block_size >= 1, "block_size", f"must be at least 1, got {cfg.block_size}", path)
+    _check(cfg.workers >= 1, "workers", f"must be at least 1, got {cfg.workers}", path)
     _check(cfg.geometry_min_inliers >= 2, "geometry_min_inliers", "must be at least 2", path)
     _check(cfg.geometry_iterations >= 1, "geometry_iterations", "must be at least 1", path)
     _check(

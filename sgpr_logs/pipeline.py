@@ -14,7 +14,9 @@ import json
 import logging
 import platform
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +42,7 @@ from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, KEYFRAME
 log = logging.getLogger(__name__)
 
 EMBED_BATCH = 256
-STAGES = ("read", "keyframes", "graphs", "embed", "score", "geometry", "write", "evaluate")
+STAGES = ("model", "read", "keyframes", "graphs", "embed", "score", "geometry", "write", "evaluate")
 
 
 class Progress(Protocol):
@@ -286,6 +288,27 @@ def _collect_keyframes(
                 kfs.embeddings.append(np.asarray(model.embed_graphs(pending), dtype=np.float32))
             pending.clear()
 
+    # Graphs are built on `workers` threads (numpy / scipy release the GIL) while this thread reads;
+    # results are taken in keyframe order, and at most `max_inflight` clouds wait at any time.
+    pool = ThreadPoolExecutor(cfg.workers, thread_name_prefix="graphs") if cfg.workers > 1 else None
+    max_inflight = 2 * cfg.workers
+    inflight: deque = deque()
+
+    def collect(limit: int) -> None:
+        while len(inflight) > limit:
+            (stamp, scan_index, pose, gt_pose, points), job = inflight.popleft()
+            graph, seconds = job if pool is None else job.result()
+            timer.seconds["graphs"] += seconds
+            kfs.stamps_ns.append(stamp)
+            kfs.scan_index.append(scan_index)
+            kfs.poses.append(pose)
+            kfs.gt_poses.append(gt_pose)
+            kfs.graphs.append(graph)
+            kfs.points.append(points)
+            pending.append(graph)
+            if len(pending) >= EMBED_BATCH:
+                flush()
+
     progress.start("read", total)
     n_scans = 0
     try:
@@ -311,19 +334,24 @@ def _collect_keyframes(
                     topic=scan.topic or cloud_topic,
                     option="--label-field or --label-topic",
                 )
-            with timer("graphs"):
-                graph = graph_of(scan.xyz, scan.labels)
-            kfs.stamps_ns.append(int(scan.stamp_ns))
-            kfs.scan_index.append(int(scan.index))
-            kfs.poses.append(np.asarray(ps.pose, dtype=np.float64))
-            kfs.gt_poses.append(None if ps.gt_pose is None else np.asarray(ps.gt_pose, dtype=np.float64))
-            kfs.graphs.append(graph)
-            kfs.points.append(int(scan.num_points))
-            pending.append(graph)
-            if len(pending) >= EMBED_BATCH:
-                flush()
+            record = (
+                int(scan.stamp_ns),
+                int(scan.index),
+                np.asarray(ps.pose, dtype=np.float64),
+                None if ps.gt_pose is None else np.asarray(ps.gt_pose, dtype=np.float64),
+                int(scan.num_points),
+            )
+            if pool is None:
+                inflight.append((record, _timed_graph(graph_of, scan.xyz, scan.labels)))
+            else:
+                inflight.append((record, pool.submit(_timed_graph, graph_of, scan.xyz, scan.labels)))
+            del ps, scan  # the cloud lives on only in the graph builder's queue
+            collect(max_inflight)
+        collect(0)
         flush()
     finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         progress.finish("read")
         close = getattr(the_log, "close", None)
         if close is not None:
@@ -336,6 +364,12 @@ def _collect_keyframes(
             option="--pose-topic or --pose-file",
         )
     return kfs, fixed_frame, cloud_topic
+
+
+def _timed_graph(graph_of, xyz: np.ndarray, labels: np.ndarray) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    graph = graph_of(xyz, labels)
+    return graph, time.perf_counter() - t0
 
 
 def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
@@ -514,7 +548,7 @@ def run_detection(
     out_dir = Path(output_dir) if output_dir is not None else default_output_dir(path)
     input_mcap = input_mcap_path(path) if cfg.with_input else None
 
-    with timer("embed"):
+    with timer("model"):
         model = stages.load_model(cfg)
     kfs, fixed_frame, cloud_topic = _collect_keyframes(path, cfg, stages, model, timer, progress)
     n = len(kfs)
