@@ -6,8 +6,11 @@ as one `.npz` (plain arrays, read with `allow_pickle=False`).
 
 from __future__ import annotations
 
+import hashlib
 import itertools
-from collections.abc import Sequence
+import json
+import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +20,8 @@ import numpy as np
 from sgpr_logs.errors import ModelError
 
 CACHE_VERSION = 1
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -100,3 +105,76 @@ def load_keyframe_set(path: str | Path) -> KeyframeSet:
             return KeyframeSet(str(z["name"]), z["stamps_ns"].copy(), z["positions"].copy(), graphs)
     except (OSError, KeyError, ValueError) as exc:
         raise ModelError(f"unreadable graph cache ({exc})", path=path, option="--cache-dir") from exc
+
+
+def keyframe_set_from_log(
+    path: str | Path,
+    keyframe_distance_m: float = 1.0,
+    read: dict[str, Any] | None = None,
+    on_keyframe: Callable[[int], None] | None = None,
+) -> KeyframeSet:
+    """Stream a log once: keyframes (pose-driven, as `detect` picks them), their graphs and
+    ground-truth positions. Training needs ground truth; a log without it is a `PoseError`."""
+    from sgpr_logs.errors import PoseError
+    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+    from sgpr_logs.reader import ReadOptions, open_log
+    from sgpr_logs.semantic_graph import build_graph
+    from sgpr_logs.sync import posed_scans
+
+    path = Path(path)
+    the_log = open_log(path, ReadOptions(**(read or {})))
+    keyframer = Keyframer(KeyframeConfig(distance_m=keyframe_distance_m))
+    stamps, positions, graphs = [], [], []
+    try:
+        for ps in posed_scans(the_log):
+            if ps.gt_pose is None:
+                raise PoseError(
+                    "training needs ground-truth poses", path=path, option="--gt-topic or --gt-file"
+                )
+            if keyframer.accept(ps.scan.stamp_ns, ps.pose) is None:
+                continue
+            graphs.append(build_graph(ps.scan.xyz, ps.scan.labels))
+            stamps.append(int(ps.scan.stamp_ns))
+            positions.append(np.asarray(ps.gt_pose, dtype=np.float64)[:3, 3])
+            if on_keyframe is not None:
+                on_keyframe(len(graphs))
+    finally:
+        close = getattr(the_log, "close", None)
+        if close is not None:
+            close()
+    return KeyframeSet(
+        path.stem, np.asarray(stamps, dtype=np.int64), np.asarray(positions).reshape(-1, 3), graphs
+    )
+
+
+def cache_path(
+    cache_dir: str | Path, path: str | Path, keyframe_distance_m: float, read: dict[str, Any]
+) -> Path:
+    """Cache file of a log: keyed by its name, size, mtime and the keyframe / reader options."""
+    path = Path(path)
+    st = path.stat()
+    key = json.dumps(
+        [path.resolve().as_posix(), st.st_size, st.st_mtime_ns, keyframe_distance_m, read], default=str
+    )
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return Path(cache_dir) / f"{path.stem}.{digest}.graphs.npz"
+
+
+def load_or_build(
+    path: str | Path,
+    cache_dir: str | Path | None,
+    keyframe_distance_m: float = 1.0,
+    read: dict[str, Any] | None = None,
+    on_keyframe: Callable[[int], None] | None = None,
+) -> KeyframeSet:
+    """The keyframe set of a log, from the cache when it is there."""
+    read = read or {}
+    if cache_dir is None:
+        return keyframe_set_from_log(path, keyframe_distance_m, read, on_keyframe)
+    cached = cache_path(cache_dir, path, keyframe_distance_m, read)
+    if cached.is_file():
+        log.info("graphs of %s from %s", path, cached)
+        return load_keyframe_set(cached)
+    ks = keyframe_set_from_log(path, keyframe_distance_m, read, on_keyframe)
+    save_keyframe_set(cached, ks)
+    return ks
