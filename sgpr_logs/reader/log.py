@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
@@ -57,6 +58,7 @@ class Log:
         self.options = options
         self.path = container.path
         self._roles: TopicRoles | None = None
+        self.partial_roles: TopicRoles | None = None
         self.role_error: TopicError | None = None
         try:
             self._roles = resolve_roles(container.topics(), options)
@@ -64,6 +66,8 @@ class Log:
             if strict or exc.topic is not None:  # a named topic that is wrong is always an error
                 raise TopicError(exc.message, path=self.path, topic=exc.topic, option=exc.option) from None
             self.role_error = TopicError(exc.message, path=self.path, topic=exc.topic, option=exc.option)
+            with contextlib.suppress(TopicError):  # the roles that do not need the failed one, for `info`
+                self.partial_roles = resolve_roles(container.topics(), options, require_cloud=False)
         self._first_cloud = None
 
     # -- description -----------------------------------------------------------------------

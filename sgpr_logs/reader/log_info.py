@@ -18,6 +18,7 @@ class LogInfo:
     topics: list[TopicInfo]
     roles: TopicRoles | None
     role_error: str | None = None
+    partial_roles: TopicRoles | None = None  # when role_error: the roles that could be chosen
     cloud_frame: str | None = None
     cloud_fields: list[CloudField] = field(default_factory=list)
     cloud_shape: tuple[int, int] | None = None  # (height, width) of the first cloud
@@ -43,20 +44,21 @@ class LogInfo:
             rate = f"{t.rate_hz:8.2f} Hz" if t.rate_hz is not None else "       - Hz"
             lines.append(f"  {t.name:<{width}}  {t.msgtype.replace('/msg/', '/'):<40} {t.count:>8}  {rate}")
         lines.append("roles:")
+        r = self.roles or self.partial_roles
         if self.roles is None:
             lines.append(f"  (not chosen) {self.role_error}")
-        else:
-            r = self.roles
-            lines.append(f"  cloud:  {r.cloud_topic}")
-            if r.label_topic:
+        if r is not None:
+            if r.cloud_topic:
+                lines.append(f"  cloud:  {r.cloud_topic}")
+            if r.cloud_topic and r.label_topic:
                 lines.append(f"  labels: topic {r.label_topic} (field {r.label_field})")
-            else:
+            elif r.cloud_topic:
                 has = any(f.name == r.label_field for f in self.cloud_fields)
                 lines.append(
                     f"  labels: field {r.label_field!r} of the cloud"
                     + ("" if has else " (absent: no labels)")
                 )
-            frame = self.cloud_frame or "the cloud frame"
+            frame = self.cloud_frame or "the LiDAR frame"
             pose = {
                 "topic": f"topic {r.pose_topic}",
                 "tf": f"TF ({', '.join(r.tf_topics)}) from {frame} to its root",
@@ -104,5 +106,6 @@ def build_info(log) -> LogInfo:
         topics=list(log.topics().values()),
         roles=roles,
         role_error=None if log.role_error is None else log.role_error.one_line(),
+        partial_roles=log.partial_roles,
         **kwargs,
     )

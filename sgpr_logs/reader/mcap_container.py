@@ -62,14 +62,22 @@ class McapContainer:
         if summary is None or summary.statistics is None:
             return None
         stats = summary.statistics
+        # Per-channel span at chunk granularity (the chunks that index the channel).
+        spans: dict[int, list[int]] = {}
+        for ci in summary.chunk_indexes:
+            for cid in ci.message_index_offsets:
+                span = spans.setdefault(cid, [ci.message_start_time, ci.message_end_time])
+                span[0] = min(span[0], ci.message_start_time)
+                span[1] = max(span[1], ci.message_end_time)
         out: dict[str, TopicInfo] = {}
         for cid, channel in summary.channels.items():
             schema = summary.schemas.get(channel.schema_id)
             msgtype = normalize_msgtype(schema.name) if schema else ""
             count = stats.channel_message_counts.get(cid, 0)
             prev = out.get(channel.topic)
-            first = stats.message_start_time if count else None
-            last = stats.message_end_time if count else None
+            span = spans.get(cid, [stats.message_start_time, stats.message_end_time])
+            first = span[0] if count else None
+            last = span[1] if count else None
             if prev is not None:
                 count += prev.count
             out[channel.topic] = TopicInfo(channel.topic, msgtype, count, first, last)

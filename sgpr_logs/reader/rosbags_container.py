@@ -43,7 +43,14 @@ class RosbagsContainer:
         return dict(sorted(out.items()))
 
     def _topic_span(self, connections) -> tuple[int | None, int | None]:
-        # rosbags keeps no per-topic time range; the bag's own range is close enough for rates.
+        """First and last message time of a topic: from a ROS 1 bag's index, else the bag's range."""
+        times = []
+        for c in connections:
+            index = getattr(c.owner, "indexes", {}).get(c.id)
+            if index:
+                times += [index[0].time, index[-1].time]
+        if times:
+            return (min(times), max(times))
         return self.time_range()
 
     def time_range(self) -> tuple[int | None, int | None]:

@@ -62,8 +62,10 @@ def _require(
     return info
 
 
-def resolve_roles(topics: dict[str, TopicInfo], opts) -> TopicRoles:
-    """Roles from the log's topics and the user's ReadOptions (explicit choices always win)."""
+def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True) -> TopicRoles:
+    """Roles from the log's topics and the user's ReadOptions (explicit choices always win).
+
+    With `require_cloud=False` a missing or ambiguous cloud leaves `cloud_topic` "" (for `info`)."""
     clouds = [t for t in topics.values() if t.msgtype == POINTCLOUD2]
     if opts.label_topic:
         _require(topics, opts.label_topic, "--label-topic", (POINTCLOUD2,), "PointCloud2")
@@ -71,6 +73,8 @@ def resolve_roles(topics: dict[str, TopicInfo], opts) -> TopicRoles:
         cloud = _require(topics, opts.cloud_topic, "--cloud-topic", (POINTCLOUD2,), "PointCloud2").name
     else:
         candidates = [t for t in clouds if t.name != opts.label_topic]
+        if not require_cloud and len(candidates) != 1:
+            candidates = [TopicInfo("", POINTCLOUD2, 0)]
         if not candidates:
             others = describe(list(topics.values())) or "none"
             raise TopicError(f"no PointCloud2 topic in the log (topics: {others})", option="--cloud-topic")
