@@ -34,3 +34,80 @@ def score(
     typer.echo(f"score(B, A) {backward:.7g}")
     typer.echo(f"{model.pair_order:<11} {combined:.7g}  (what detection uses)")
     typer.echo(f"weights     {model.source} ({model.kind}, coordinates {model.coordinates})")
+
+
+@app.command()
+def train(
+    logs: Annotated[list[Path], typer.Argument(help="Training logs with labelled clouds and ground truth.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Best model (by validation F1-max).")],
+    val: Annotated[list[Path], typer.Option("--val", help="Validation log (repeatable); not a test log.")],
+    epochs: Annotated[int, typer.Option(help="Planned epochs (the learning rate decays over them).")] = 40,
+    seed: Annotated[int, typer.Option(help="Seed of sampling, augmentation and init.")] = 0,
+    coordinates: Annotated[str, typer.Option(help="Node coordinates: gravity or raw.")] = "gravity",
+    pair_order: Annotated[str, typer.Option(help="How the two score orders combine.")] = "mean",
+    anchors: Annotated[int, typer.Option(help="Anchor keyframes per batch (3x graphs).")] = 32,
+    time_budget: Annotated[float, typer.Option(help="Stop after this many minutes (0: none).")] = 0.0,
+    init_weights: Annotated[Path | None, typer.Option(help="Start from these weights.")] = None,
+    cache_dir: Annotated[
+        Path | None, typer.Option(help="Cache each log's keyframe graphs here (one .npz per log).")
+    ] = None,
+    keyframe_distance: Annotated[float, typer.Option(help="Keyframe spacing in metres.")] = 1.0,
+    resume: Annotated[bool, typer.Option(help="Continue from OUTPUT's .last checkpoint.")] = False,
+) -> None:
+    """Train an SG-PR model for loop detection on simulated (or any ground-truthed) logs."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from sgpr_logs.model.keyframe_sets import load_or_build
+    from sgpr_logs.model.training import TrainConfig, Trainer
+
+    config = TrainConfig(
+        epochs=epochs,
+        seed=seed,
+        coordinates=coordinates,
+        pair_order=pair_order,
+        anchors_per_batch=anchors,
+        time_budget_s=time_budget * 60.0,
+        init_weights=None if init_weights is None else str(init_weights),
+    )
+    console = Console(stderr=True)
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[info]}"),
+    )
+    with Progress(*columns, console=console) as bar:
+        sets = {}
+        for path in [*logs, *val]:
+            task = bar.add_task(f"graphs {path.name}", total=None, info="")
+            ks = load_or_build(
+                path, cache_dir, keyframe_distance, on_keyframe=lambda n, t=task: bar.update(t, completed=n)
+            )
+            bar.update(task, total=len(ks), completed=len(ks), info=f"{len(ks)} keyframes")
+            sets[path] = ks
+        trainer = Trainer([sets[p] for p in logs], [sets[p] for p in val], config, output)
+        if resume and trainer.resume():
+            console.print(f"resumed after epoch {trainer.epoch}")
+        epoch_task = bar.add_task("epochs", total=epochs, completed=trainer.epoch, info="")
+        batch_task = bar.add_task("batches", total=None, info="")
+
+        def progress(phase: str, done: int, total: int, info: dict[str, float]) -> None:
+            if phase == "train":
+                bar.update(batch_task, total=total, completed=done, info=f"loss {info['loss']:.3f}")
+            else:
+                bar.update(epoch_task, completed=done)
+                console.print(
+                    f"epoch {done}: loss {info['train_loss']:.3f}, val per-query F1-max "
+                    f"{info['val_per_query_f1_max']:.3f}, pair F1-max {info['val_pair_f1_max']:.3f}, "
+                    f"{info['epoch_s']:.0f} s"
+                )
+
+        trainer.progress = progress
+        result = trainer.run()
+    typer.echo(
+        f"best epoch {result.best_epoch}: val per-query F1-max "
+        f"{result.best_metrics.get('val_per_query_f1_max', float('nan')):.3f}, pair F1-max "
+        f"{result.best_metrics.get('val_pair_f1_max', float('nan')):.3f} -> {output}"
+    )
