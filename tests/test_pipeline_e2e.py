@@ -67,16 +67,10 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
     from sgpr_logs.writers.mcap_channels import TOPIC_CANDIDATES
 
     before = sim_log.read_bytes()
-    args = [
-        "detect",
-        str(sim_log),
-        "--all-queries",
-        "--time-window",
-        "10",
-        "--distance-window",
-        "20",
-        "--with-input",
-    ]
+    cfg = sim_log.parent / "detect.yaml"
+    cfg.write_text("threshold: 0.9\nnms_radius_m: 4.0\nread:\n  cloud_topic: /lidar/points\n")
+    args = ["detect", str(sim_log), "--all-queries", "--time-window", "10", "--distance-window", "20"]
+    args += ["--with-input", "--config", str(cfg), "--threshold", "0.4"]
     w = _weights()
     if w is not None:
         args += ["--weights", w]
@@ -96,6 +90,12 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
         "evaluation/trajectory_loops.png",
     ):
         assert (out / name).is_file(), name
+    # The config file applies, the command line wins over it, and the effective config is written.
+    from sgpr_logs.config import load_config
+
+    eff = load_config(out / "config.yaml")
+    assert (eff.threshold, eff.nms_radius_m, eff.time_window_s) == (0.4, 4.0, 10.0)
+    assert eff.read["cloud_topic"] == "/lidar/points" and eff.all_queries
     cand = read_candidates(out / "loop_candidates.csv")
     kf = np.genfromtxt(out / "keyframes.csv", delimiter=",", names=True)
     assert len(kf) > 20 and len(cand) > 0 and cand["query_index"].is_unique
@@ -119,6 +119,13 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
         topics_copy = {c.topic for c in make_reader(f).get_summary().channels.values()}
         topics_in = {c.topic for c in make_reader(g).get_summary().channels.values()}
     assert topics_in < topics_copy and "/sgpr/scene" in topics_copy
+    # `evaluate` reruns the evaluation from the folder alone (ground truth from keyframes.csv).
+    (out / "evaluation" / "summary.json").unlink()
+    res = CliRunner().invoke(app, ["evaluate", str(out)] + (["--weights", w] if w else []))
+    assert res.exit_code == 0, res.output
+    again = json.loads((out / "evaluation" / "summary.json").read_text())
+    assert again["retrieval"]["f1_max"] == summary["retrieval"]["f1_max"]
+    assert again["pair"] == summary["pair"]
     g = read_g2o(out / "posegraph.g2o")
     assert len(g.vertices) == len(kf)
     assert len(g.edges) == len(kf) - 1 + int(cand["accepted"].sum())

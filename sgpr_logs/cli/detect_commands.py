@@ -217,7 +217,7 @@ def detect(
         "time_window_s": time_window,
         "distance_window_m": distance_window,
         "keyframe_distance_m": keyframe_distance,
-        "weights": None if weights is None else str(weights),
+        "weights": None if weights is None else str(weights.expanduser().resolve()),
         "score_order": score_order,
         "geometry_check": geometry_check,
     }
