@@ -220,6 +220,7 @@ class _PoseSource:
     tf: TfTree
     tol_ns: int
     by_index: np.ndarray | None = None  # KITTI: (M, 4, 4) per scan index
+    of_lidar: bool = False  # a pose file: the poses are the LiDAR's own, no extrinsic
 
     def __post_init__(self) -> None:
         self._warned: set[str] = set()
@@ -227,7 +228,14 @@ class _PoseSource:
 
     def _extrinsic(self, body: str, frame: str, stamp_ns: int) -> np.ndarray | None:
         """T_body_frame from TF; identity (with one warning) when TF does not link them."""
-        if not body or not frame or body == frame:
+        if body == frame or not frame:
+            return np.eye(4)
+        if not body:
+            if "" not in self._warned:
+                self._warned.add("")
+                log.warning(
+                    "%s names no child frame (PoseStamped); taking it as the pose of %s", self.name, frame
+                )
             return np.eye(4)
         if body in self.tf.frames and frame in self.tf.frames and self.tf.connected(body, frame):
             return self.tf.transform(body, frame, stamp_ns, self.tol_ns)
@@ -251,8 +259,8 @@ class _PoseSource:
         if self.track is None:
             return self.tf.transform(self.fixed_frame, scan.frame_id, scan.stamp_ns, self.tol_ns)
         T_fixed_body = self.track.at(scan.stamp_ns, self.tol_ns)
-        if T_fixed_body is None:
-            return None
+        if T_fixed_body is None or self.of_lidar:
+            return T_fixed_body
         T_body_lidar = self._extrinsic(self.track.child, scan.frame_id, scan.stamp_ns)
         if T_body_lidar is None:
             return None
@@ -288,7 +296,7 @@ def _file_source(path: str, name: str, tf: TfTree, tol_ns: int, option: str) -> 
         mats = np.stack([_matrix(t, q) for t, q in zip(table.translations, table.quaternions, strict=True)])
         return _PoseSource(name, "file", None, tf, tol_ns, by_index=mats)
     track = PoseTrack("file", "", table.stamps_ns, table.translations, table.quaternions, source=str(path))
-    return _PoseSource(name, "file", track, tf, tol_ns)
+    return _PoseSource(name, "file", track, tf, tol_ns, of_lidar=True)
 
 
 def _topic_source(topic: str, samples: list[PoseSample], tf: TfTree, tol_ns: int, log_path, option: str):
