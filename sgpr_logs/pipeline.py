@@ -568,6 +568,11 @@ def run_detection(
         cfg.pair_time_gap_s,
     )
     gt = np.asarray(kfs.gt_poses) if kfs.has_gt else None
+    n_gt = sum(g is not None for g in kfs.gt_poses)
+    if 0 < n_gt < n:
+        log.warning(
+            "%s: ground truth covers %d of %d keyframes; no evaluation (use --gt-file)", path, n_gt, n
+        )
     pairs = PairAccumulator(gt[:, :3, 3], stamps, window) if gt is not None else None
 
     with timer("score"):
