@@ -4,16 +4,16 @@ Clustering is exact Euclidean clustering (single linkage: two points of a class 
 they lie within the class tolerance, clusters are the connected components), the result PCL's
 `EuclideanClusterExtraction` gives the authors, computed without a per-point search:
 
-1. Every class is scaled by 1 / tolerance, so all classes share tolerance 1, and classes are moved
-   apart so that they never touch. One pass then clusters all classes at once.
+1. Every class is scaled by 1 / tolerance, so all classes share tolerance 1, and the classes' cells
+   are moved apart so that they never touch. One pass then clusters all classes at once.
 2. Points are hashed into cells of edge 1/sqrt(3): any two points of a cell lie within 1, so a cell
    is joined whole. Points within 1 of each other lie in cells at most 2 apart on each axis.
 3. Candidate cell pairs (Chebyshev distance <= 2, from a cKDTree on the occupied cells) whose point
    bounding boxes are more than 1 apart are dropped; pairs whose boxes lie wholly within 1, or
    whose representative points do, are joined at once.
-4. Only the pairs left undecided that still link different components need points: the points of
-   such a cell within 1 of the partner cell's box go into one cKDTree, its `query_pairs(1)` edges
-   between different components are added, and `connected_components` gives the clusters.
+4. Only the pairs left undecided that still link different components need points: of each such
+   pair, the points within 1 of the partner cell's box are compared with each other (a handful
+   per pair, all pairs in one vectorised batch), and `connected_components` gives the clusters.
 
 No approximation is made: the result depends neither on the grid origin nor on the point order,
 so rotating a scan rotates the centroids and changes nothing else. Vehicles are split by their
@@ -39,7 +39,7 @@ from sgpr_logs.label_maps import NODE_CLASS_NAMES, NUM_NODE_CLASSES, LabelMap
 AUTHORS_TOLERANCE_M: tuple[float, ...] = (0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 0.5, 2.0, 0.2, 2.0, 0.2, 0.2)
 AUTHORS_MIN_POINTS: tuple[int, ...] = (100, 100, 100, 300, 300, 300, 100, 200, 50, 300, 100, 50)
 _CELL = 1.0 / math.sqrt(3.0)  # cell edge in tolerance units: a cell's diagonal is exactly 1
-_GROUND_SAMPLE = 4096
+_GROUND_SAMPLE = 4096  # ground points used for the plane (seeded subsample)
 
 
 @dataclass(frozen=True)
@@ -227,12 +227,12 @@ def build_graph(
         finite = np.isfinite(xyz).all(axis=1)
         node = np.where(finite, node, -1)
         ground &= finite
-    height, rotation = estimate_ground(xyz[ground], config)
+    height, rotation = estimate_ground(xyz, config, mask=ground)
 
     idx = np.flatnonzero(node >= 0)
     if idx.size == 0:
         return replace(SemanticGraph.empty(), ground_height=height, gravity_rotation=rotation)
-    points = xyz[idx].astype(np.float64)
+    rows = np.ascontiguousarray(xyz[idx].T, dtype=np.float64)  # (3, n): numpy's fast layout here
     cls = node[idx].astype(np.int64)
     inst = instance[idx]
 
@@ -248,7 +248,7 @@ def build_graph(
     tol = np.asarray(config.tolerance_m, dtype=np.float64)
     n_euclid = 0
     if euclid.any():
-        comp = euclidean_clusters(points[euclid], cls[euclid], tol)
+        comp = _euclidean_clusters(np.ascontiguousarray(rows[:, euclid]), cls[euclid], tol)
         cluster[euclid] = comp
         n_euclid = int(comp.max()) + 1 if comp.size else 0
     if by_instance.any():
@@ -266,9 +266,7 @@ def build_graph(
     keep = counts >= min_points
     if config.max_points is not None:
         keep &= from_instance | (counts <= config.max_points)
-    sums = np.stack(
-        [np.bincount(cluster, weights=points[:, j], minlength=n_clusters) for j in range(3)], axis=1
-    )
+    sums = np.stack([np.bincount(cluster, weights=row, minlength=n_clusters) for row in rows], axis=1)
     kept = np.flatnonzero(keep)
     centroids = sums[kept] / counts[kept, None]
     classes, counts = cluster_class[kept], counts[kept]
@@ -300,16 +298,19 @@ def euclidean_clusters(points: np.ndarray, groups: np.ndarray, tolerance: np.nda
     run 0..M-1 and never mix groups. See the module docstring for the method. Arrays are handled
     as (3, N) rows, since numpy reduces contiguous rows much faster than (N, 3) columns.
     """
-    n = len(points)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return _euclidean_clusters(np.ascontiguousarray(points.T), np.asarray(groups, np.int64), tolerance)
+
+
+def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
+    """`euclidean_clusters` of (3, N) C-contiguous float64 rows."""
+    n = rows.shape[1]
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    scaled = np.ascontiguousarray(np.asarray(points).T, dtype=np.float64)
-    scaled *= 1.0 / tolerance[groups]
+    scaled = rows * (1.0 / tolerance[groups])
     scaled -= scaled.min(axis=1)[:, None]
     cells = np.multiply(scaled, 1.0 / _CELL, order="C").astype(np.int64)  # >= 0: truncation is floor
-    stride = int(cells[0].max()) + 8  # classes side by side along x, never within reach
-    cells[0] += groups * stride
-    scaled[0] += groups * (stride * _CELL)
+    cells[0] += groups * (int(cells[0].max()) + 8)  # classes side by side, never within reach
 
     dims = cells.max(axis=1) + 1
     if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
@@ -349,18 +350,9 @@ def euclidean_clusters(points: np.ndarray, groups: np.ndarray, tolerance: np.nda
     ua, ub = ua[open_pair], ub[open_pair]
     if len(ua):
         counts = np.diff(np.append(first, n))
-        side = np.concatenate(
-            [
-                _points_near_box(ua, ub, first, counts, q, lo, hi),
-                _points_near_box(ub, ua, first, counts, q, lo, hi),
-            ]
-        )
-        frontier = np.unique(side)
-        close = cKDTree(np.ascontiguousarray(q[:, frontier].T)).query_pairs(1.0, output_type="ndarray")
-        pa, pb = cell_of[frontier[close[:, 0]]], cell_of[frontier[close[:, 1]]]
-        link = label[pa] != label[pb]
-        if link.any():
-            label = _components(n_cells, np.concatenate([ea, pa[link]]), np.concatenate([eb, pb[link]]))
+        linked = _pairs_within_one(ua, ub, first, counts, q, lo, hi)
+        if linked.any():
+            label = _components(n_cells, np.concatenate([ea, ua[linked]]), np.concatenate([eb, ub[linked]]))
 
     out = np.empty(n, dtype=np.int64)
     out[order] = label[cell_of]
@@ -379,8 +371,8 @@ def _points_near_box(
     q: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
-) -> np.ndarray:
-    """Sorted-order indices of the points of `cells[k]` within 1 of the box of `others[k]`."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """(point index, pair) for the points of `cells[k]` within 1 of the box of `others[k]`."""
     reps = counts[cells]
     pair = np.repeat(np.arange(len(cells)), reps)
     offset = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
@@ -388,7 +380,53 @@ def _points_near_box(
     other = others[pair]
     p = q[:, idx]
     d = np.maximum(np.maximum(lo[:, other] - p, p - hi[:, other]), 0.0)
-    return idx[_sq_norm(d) <= 1.0]
+    keep = _sq_norm(d) <= 1.0
+    return idx[keep], pair[keep]
+
+
+_CROSS_CHUNK = 1 << 20  # point pairs compared at once (bounds the memory of the exact check)
+
+
+def _pairs_within_one(
+    ua: np.ndarray,
+    ub: np.ndarray,
+    first: np.ndarray,
+    counts: np.ndarray,
+    q: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+) -> np.ndarray:
+    """(m,) bool: cells `ua[k]` and `ub[k]` hold two points within 1 of each other.
+
+    Only points within 1 of the other cell's box can be such a pair, so all pairs of those
+    (usually few) points are compared, in chunks of about `_CROSS_CHUNK` distances.
+    """
+    m = len(ua)
+    ia, pa = _points_near_box(ua, ub, first, counts, q, lo, hi)
+    ib, pb = _points_near_box(ub, ua, first, counts, q, lo, hi)
+    na = np.bincount(pa, minlength=m)
+    nb = np.bincount(pb, minlength=m)
+    start_b = np.cumsum(nb) - nb
+    linked = np.zeros(m, dtype=bool)
+    # each A-side point is compared with every B-side point of its pair
+    per_point = nb[pa]
+    ends = np.cumsum(per_point)
+    lo_point = 0
+    while lo_point < len(ia):
+        hi_point = int(
+            np.searchsorted(ends, ends[lo_point] - per_point[lo_point] + _CROSS_CHUNK, side="right")
+        )
+        hi_point = max(hi_point, lo_point + 1)
+        reps = per_point[lo_point:hi_point]
+        a_local = np.repeat(np.arange(lo_point, hi_point), reps)
+        within = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
+        b_local = start_b[pa[a_local]] + within
+        d = q[:, ia[a_local]] - q[:, ib[b_local]]
+        hit = _sq_norm(d) <= 1.0
+        linked[pa[a_local[hit]]] = True
+        lo_point = hi_point
+    del na
+    return linked
 
 
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -396,8 +434,12 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return connected_components(graph, directed=False)[1].astype(np.int64)
 
 
-def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -> tuple[float, np.ndarray]:
+def estimate_ground(
+    ground_xyz: np.ndarray, config: GraphConfig | None = None, mask: np.ndarray | None = None
+) -> tuple[float, np.ndarray]:
     """(ground_height, gravity_rotation) from ground-labelled points; (nan, identity) if unknown.
+
+    `mask` selects the ground points of `ground_xyz` (saves copying them out of a whole scan).
 
     A plane is fitted to the ground points within `ground_radius_m` (horizontal) of the sensor:
     RANSAC over seeded point triples, then least squares (smallest principal axis) on the inliers,
@@ -406,14 +448,17 @@ def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -
     """
     config = _DEFAULT_CONFIG if config is None else config
     identity = np.eye(3)
-    p = np.asarray(ground_xyz, dtype=np.float64).reshape(-1, 3).T  # (3, N) rows: fast reductions
-    p = p[:, p[0] * p[0] + p[1] * p[1] <= config.ground_radius_m**2]
-    if p.shape[1] < max(config.ground_min_points, 3):
+    xyz = np.asarray(ground_xyz).reshape(-1, 3)
+    near = np.arange(len(xyz)) if mask is None else np.flatnonzero(mask)
+    x, y = xyz[near, 0], xyz[near, 1]
+    near = near[x * x + y * y <= config.ground_radius_m**2]
+    if len(near) < max(config.ground_min_points, 3):
         return float("nan"), identity
     rng = np.random.default_rng(config.seed)
-    if p.shape[1] > _GROUND_SAMPLE:  # a seeded subsample is plenty for three plane parameters
-        p = p[:, np.sort(rng.choice(p.shape[1], size=_GROUND_SAMPLE, replace=False))]
-    tri = p[:, rng.integers(0, p.shape[1], size=(3, 128))]  # (3 xyz, 3 corners, 128 hypotheses)
+    if len(near) > _GROUND_SAMPLE:  # a seeded subsample is plenty for three plane parameters
+        near = near[np.sort(rng.choice(len(near), size=_GROUND_SAMPLE, replace=False))]
+    p = np.ascontiguousarray(xyz[near].T, dtype=np.float64)  # (3, n) rows: fast reductions
+    tri = p[:, rng.integers(0, p.shape[1], size=(3, 64))]  # (3 xyz, 3 corners, 64 hypotheses)
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], axis=0)
     length = np.sqrt(_sq_norm(normals))
     min_nz = math.cos(math.radians(config.ground_max_tilt_deg))
@@ -424,7 +469,8 @@ def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -
         return float("nan"), identity
     normals, origin = normals[:, upright], tri[:, 0, upright]
     offsets = -(normals * origin).sum(axis=0)
-    support = (np.abs(normals.T @ p + offsets[:, None]) < config.ground_inlier_m).sum(axis=1)
+    scored = p[:, :1024]  # hypotheses are scored on part of the (random) sample
+    support = (np.abs(normals.T @ scored + offsets[:, None]) < config.ground_inlier_m).sum(axis=1)
     best = int(np.argmax(support))
     n, d = normals[:, best], offsets[best]
     for _ in range(2):
