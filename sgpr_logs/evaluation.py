@@ -246,12 +246,23 @@ def _clean(obj):
     return obj
 
 
+@dataclass(frozen=True)
+class AcceptedLoops:
+    """Accepted candidates judged against ground truth, and the revisits they leave open."""
+
+    query: np.ndarray
+    match: np.ndarray
+    true: np.ndarray  # (L,) bool: within the revisit radius
+    missed: np.ndarray  # (N,) bool: a revisit query with no accepted true loop within cover_m
+
+
 @dataclass
 class EvaluationReport:
     summary: dict
     curves: pd.DataFrame
     retrieval: RetrievalResult
     positions_xy: np.ndarray
+    loops: AcceptedLoops | None = None
 
     def write(self, out_dir: str | Path, threshold: float) -> list[Path]:
         """evaluation/summary.json, pr_curve.csv, pr_curve.png, trajectory_loops.png (atomically)."""
@@ -272,7 +283,7 @@ class EvaluationReport:
             plot_pr_curves(self.curves, self.summary, tmp)
         written.append(out / "pr_curve.png")
         with atomic_path(out / "trajectory_loops.png") as tmp:
-            plot_trajectory(self.positions_xy, self.retrieval, threshold, tmp)
+            plot_trajectory(self.positions_xy, self.retrieval, threshold, tmp, self.loops)
         written.append(out / "trajectory_loops.png")
         return written
 
@@ -288,6 +299,7 @@ def evaluate(
     pairs: PairAccumulator | None = None,
     candidates: pd.DataFrame | None = None,
     threshold: float | None = None,
+    cover_m: float = 5.0,
 ) -> EvaluationReport:
     """Both protocols (the pair one when its accumulator was fed) and the accepted loops' quality."""
     gt_xy = np.asarray(gt_poses)[:, :3, 3]
@@ -315,9 +327,25 @@ def evaluate(
         p.update(negatives=pairs.negatives)
         summary["pair"] = p
         frames.append(pc.frame("pair"))
+    loops = None
     if candidates is not None:
-        summary["accepted"] = accepted_report(candidates, np.asarray(gt_poses), window.revisit_radius_m)
-    return EvaluationReport(summary, pd.concat(frames, ignore_index=True), ret, gt_xy[:, :2])
+        acc = accepted_report(candidates, np.asarray(gt_poses), window.revisit_radius_m)
+        sel = candidates["accepted"].to_numpy(bool)
+        q = candidates["query_index"].to_numpy(int)[sel]
+        m = candidates["match_index"].to_numpy(int)[sel]
+        true = np.linalg.norm(gt_xy[q, :2] - gt_xy[m, :2], axis=1) <= window.revisit_radius_m
+        # A revisit is covered when an accepted true loop has its query within cover_m of travel.
+        s = np.asarray(travelled_m, dtype=np.float64)
+        covered = np.zeros(len(s), dtype=bool)
+        if true.any():
+            near = np.abs(s[:, None] - s[q[true]][None, :]) <= cover_m
+            covered = near.any(axis=1)
+        missed = ret.revisit & ~covered
+        acc["revisits_covered"] = float(1.0 - missed.sum() / ret.revisit.sum()) if ret.revisit.any() else None
+        acc["cover_m"] = cover_m
+        summary["accepted"] = acc
+        loops = AcceptedLoops(q, m, true, missed)
+    return EvaluationReport(summary, pd.concat(frames, ignore_index=True), ret, gt_xy[:, :2], loops)
 
 
 def _pyplot():
@@ -347,36 +375,43 @@ def plot_pr_curves(curves: pd.DataFrame, summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_trajectory(xy: np.ndarray, ret: RetrievalResult, threshold: float, path: Path) -> None:
-    """The route (ground truth) with each query's best match at the threshold: true loops green,
-    false red, revisits missed orange."""
+def plot_trajectory(
+    xy: np.ndarray, ret: RetrievalResult, threshold: float, path: Path, loops: AcceptedLoops | None = None
+) -> None:
+    """The route (ground truth) with its loops: true green, false red, missed revisits orange.
+
+    With `loops` these are the accepted loops (what the run outputs); without, each query's best
+    match at the threshold.
+    """
     plt = _pyplot()
     from matplotlib.collections import LineCollection
 
+    if loops is None:
+        pred = np.nan_to_num(ret.best_score, nan=-np.inf) >= threshold
+        q_all = np.flatnonzero(pred)
+        m_all = ret.best_match[q_all]
+        true = ret.correct[q_all]
+        missed = ret.revisit & ~(pred & ret.correct)
+        title = f"Best matches at threshold {threshold:g}"
+    else:
+        q_all, m_all, true, missed = loops.query, loops.match, loops.true, loops.missed
+        title = f"Accepted loops (threshold {threshold:g})"
     fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
     ax.plot(xy[:, 0], xy[:, 1], color="0.6", lw=1.0, label="route", zorder=1)
-    pred = np.nan_to_num(ret.best_score, nan=-np.inf) >= threshold
-    for sel, color, name in (
-        (pred & ret.correct, "tab:green", "true loop"),
-        (pred & ~ret.correct, "tab:red", "false loop"),
-    ):
-        q = np.flatnonzero(sel)
-        segs = np.stack([xy[q], xy[ret.best_match[q]]], axis=1) if len(q) else np.zeros((0, 2, 2))
-        ax.add_collection(LineCollection(segs, colors=color, lw=0.8, label=f"{name} ({len(q)})", zorder=3))
-    missed = np.flatnonzero(ret.revisit & ~(pred & ret.correct))
+    idx = np.flatnonzero(missed)
     ax.scatter(
-        xy[missed, 0],
-        xy[missed, 1],
-        s=6,
-        color="tab:orange",
-        label=f"missed revisit ({len(missed)})",
-        zorder=2,
+        xy[idx, 0], xy[idx, 1], s=6, color="tab:orange", label=f"missed revisit ({len(idx)})", zorder=2
     )
+    for sel, color, name in ((true, "tab:green", "true loop"), (~true, "tab:red", "false loop")):
+        q, m = q_all[sel], m_all[sel]
+        segs = np.stack([xy[q], xy[m]], axis=1) if len(q) else np.zeros((0, 2, 2))
+        ax.add_collection(LineCollection(segs, colors=color, lw=1.0, label=f"{name} ({len(q)})", zorder=3))
+        ax.scatter(xy[q, 0], xy[q, 1], s=8, color=color, zorder=4)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"Loops at threshold {threshold:g}")
+    ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, format="png")
     plt.close(fig)

@@ -599,6 +599,7 @@ def run_detection(
                 pairs=pairs,
                 candidates=candidates,
                 threshold=cfg.threshold,
+                cover_m=max(cfg.nms_radius_m, 1.0),
             )
             evaluation = report.summary
 
@@ -828,6 +829,7 @@ def evaluate_results(
         pairs=pairs,
         candidates=read_candidates(d / "loop_candidates.csv"),
         threshold=cfg.threshold,
+        cover_m=max(cfg.nms_radius_m, 1.0),
     )
     if write:
         report.write(d / "evaluation", cfg.threshold)

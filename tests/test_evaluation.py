@@ -110,6 +110,9 @@ def test_evaluate_writes_report_and_checks_accepted_loops(tmp_path) -> None:
     s = rep.summary
     assert s["accepted"]["true_positives"] == 1 and s["accepted"]["false_positives"] == 1
     assert s["accepted"]["relative_pose_median_translation_error_m"] == pytest.approx(0.2)
+    # Of the revisits 4, 5, 7 only 4 has an accepted true loop within 5 m of travel.
+    assert s["accepted"]["revisits_covered"] == pytest.approx(1 / 3)
+    assert list(np.flatnonzero(rep.loops.missed)) == [5, 7] and list(rep.loops.true) == [True, False]
     at = s["retrieval"]["at_threshold"]
     assert (at["true_positives"], at["false_positives"], at["missed_revisits"]) == (1, 2, 2)
     files = rep.write(tmp_path / "evaluation", threshold=0.65)
