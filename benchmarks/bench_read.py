@@ -3,9 +3,9 @@
 Makes a 64-beam log itself (1875 columns = 120,000 points a scan, point_step 32 with x, y, z,
 intensity, time, label, ring and padding) in a temporary folder as MCAP uncompressed, MCAP zstd
 and a ROS 1 bag, then for each prints:
-  raw      seconds to read the file's bytes (page cache warm, best of 3)
+  raw      seconds to read the file's bytes (page cache warm, best of 5)
   +decomp  for zstd: seconds to read and decompress every chunk
-  decode   seconds for `open_log(path).scans()` to yield every Scan (xyz + labels), best of 3
+  decode   seconds for `open_log(path).scans()` to yield every Scan (xyz + labels), best of 5
   ratio    decode / (raw + decompression); the target is < 1.5
 
     python benchmarks/bench_read.py [--scans 50] [--keep DIR]
@@ -120,7 +120,7 @@ def make_logs(folder: Path, scans: int) -> dict[str, Path]:
     return paths
 
 
-def best(fn, repeat: int = 3) -> float:
+def best(fn, repeat: int = 5) -> float:
     times = []
     for _ in range(repeat):
         t = time.perf_counter()

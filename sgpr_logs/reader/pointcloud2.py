@@ -168,8 +168,8 @@ def _labels_of(records: np.ndarray, name: str) -> np.ndarray:
 
 
 def _gather(values: np.ndarray, keep: np.ndarray | None, dtype) -> np.ndarray:
-    """Rows `keep` (or all) as a contiguous array of `dtype`, copied once from the (strided) view."""
-    out = values if keep is None else np.compress(keep, values, axis=0)
+    """Rows `keep` (indices, or all) as a contiguous array of `dtype`, copied once from the view."""
+    out = values if keep is None else values.take(keep, axis=0)
     if out.dtype != dtype or not out.dtype.isnative:
         return out.astype(dtype)
     return out if keep is not None else out.copy()  # never a view of the message buffer
@@ -204,9 +204,9 @@ def decode_pointcloud2(
     with np.errstate(invalid="ignore", over="ignore"):
         finite = np.isfinite(view[:, 0] + view[:, 1] + view[:, 2])
     dropped = int(n - np.count_nonzero(finite))
-    keep = finite if dropped else None
+    keep = np.flatnonzero(finite) if dropped else None  # take() by index gathers fastest
     if opaque is not None:
-        rows = opaque.copy() if keep is None else np.compress(keep, opaque)
+        rows = opaque.copy() if keep is None else opaque.take(keep)
         xyz = rows.view(view.dtype).reshape(-1, 3)
         if xyz.dtype != np.float32 or not xyz.dtype.isnative:
             xyz = xyz.astype(np.float32)
