@@ -69,6 +69,7 @@ class Log:
             with contextlib.suppress(TopicError):  # the roles that do not need the failed one, for `info`
                 self.partial_roles = resolve_roles(container.topics(), options, require_cloud=False)
         self._first_cloud = None
+        self._warned_zero = False
 
     # -- description -----------------------------------------------------------------------
 
@@ -125,7 +126,7 @@ class Log:
             return raw.log_time_ns
         stamp = header_stamp_ns(msg)
         if stamp == 0:
-            if not getattr(self, "_warned_zero", False):
+            if not self._warned_zero:
                 self._warned_zero = True
                 log.warning("%s: %s has zero header stamps; using log time", self.path, raw.topic)
             return raw.log_time_ns
