@@ -368,7 +368,10 @@ def plot_pr_curves(curves: pd.DataFrame, summary: dict, path: Path) -> None:
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower left")
+    if ax.lines:
+        ax.legend(loc="lower left")
+    else:
+        ax.text(0.5, 0.5, "no revisits in the ground truth", ha="center", va="center")
     ax.set_title("Precision-recall")
     fig.tight_layout()
     fig.savefig(path, format="png")

@@ -316,3 +316,18 @@ def test_evaluate_results_folder_reproduces_the_summary(
     tum.write_text("".join(f"{r[0] * 1e-9:.9f} " + " ".join(f"{v:.9f}" for v in r[1:]) + "\n" for r in rows))
     from_file = evaluate_results(out, gt_file=tum, model=FakeModel(), write=False)
     assert from_file["retrieval"]["f1_max"] == pytest.approx(first["retrieval"]["f1_max"])
+
+
+def test_a_log_too_short_for_any_loop_still_writes_valid_outputs(log_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    from sgpr_logs.writers.g2o import read_g2o
+
+    res = run_detection(log_path, stages=fake_stages(_route(3, 0.02)))
+    out = res.output_dir
+    assert len(res.candidates) == 0 and len(res.keyframes) == 3
+    assert (out / "loop_candidates.csv").read_text().count("\n") == 1  # the header only
+    assert len(read_g2o(out / "posegraph.g2o").vertices) == 3
+    with open(out / "loops.mcap", "rb") as f:
+        assert sum(1 for _ in make_reader(f).iter_messages()) == 1 + 3 + 1  # poses, 3 scenes, evaluation
+    assert res.evaluation["retrieval"]["revisit_queries"] == 0
