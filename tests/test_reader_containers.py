@@ -77,7 +77,26 @@ def test_old_ros2_bag_without_definitions_uses_default_types(tmp_path, sim):
     meta = folder / "metadata.yaml"
     meta.write_text(meta.read_text().replace("type_description_hash: RIHS01_", "type_description_hash: x"))
     with open_log(folder) as log:
+        assert all(c.msgdef.format.name == "NONE" for c in log.container._reader.connections)
         assert len(list(log.scans())) == 6
+
+
+def test_mcap_with_empty_schemas_uses_default_types(tmp_path, sim):
+    from mcap.writer import Writer
+
+    path = tmp_path / "noschema.mcap"
+    clouds = [m for m in sim if m.topic == "/lidar/points"]
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(PC2, "ros2msg", b"")
+        cid = w.register_channel("/lidar/points", "cdr", sid)
+        for m in clouds:
+            w.add_message(cid, m.log_time_ns, TS2.serialize_cdr(m.msg, PC2), m.log_time_ns)
+        w.finish()
+    with open_log(path) as log:
+        scans = list(log.scans())
+    assert len(scans) == 6 and scans[0].num_points == 300
 
 
 @pytest.mark.parametrize("fmt", ["mcap", "mcap-zstd"])
