@@ -25,7 +25,7 @@ def simulate_command(
     length: Annotated[float, typer.Option("--length", help="Drive length in metres.")] = 2000.0,
     speed: Annotated[float, typer.Option("--speed", help="Cruise speed in m/s (slower in turns).")] = 9.0,
     beams: Annotated[int, typer.Option("--beams", help="LiDAR beams.")] = 64,
-    columns: Annotated[int, typer.Option("--columns", help="Columns per revolution.")] = 1024,
+    columns: Annotated[int, typer.Option("--columns", help="Columns per revolution.")] = 2048,
     rate: Annotated[float, typer.Option("--rate", help="Sweeps per second.")] = 10.0,
     fov_up: Annotated[float, typer.Option("--fov-up", help="Highest beam elevation, degrees.")] = 3.0,
     fov_down: Annotated[float, typer.Option("--fov-down", help="Lowest beam elevation, degrees.")] = -25.0,
@@ -45,6 +45,20 @@ def simulate_command(
     loop_blocks: Annotated[
         str, typer.Option("--loop-blocks", help="Revisited loop size in blocks, WxH.")
     ] = "1x1",
+    route: Annotated[
+        str | None,
+        typer.Option(
+            "--route",
+            help="Route parts driven once, comma-separated (loop-ccw, loop-cw, excursion, detour); "
+            "default: loop, excursion, reverse loop, ... repeated to --length.",
+        ),
+    ] = None,
+    block_size: Annotated[
+        str, typer.Option("--block-size", help="Street spacing range in metres, MIN-MAX.")
+    ] = "70-125",
+    zstd_level: Annotated[
+        int | None, typer.Option("--zstd-level", help="MCAP chunk compression level (default 3).")
+    ] = None,
     preview: Annotated[
         Path | None, typer.Option("--preview", help="Write a bird's-eye PNG of a scan and the route.")
     ] = None,
@@ -66,10 +80,17 @@ def simulate_command(
         lw, lh = (int(v) for v in loop_blocks.lower().split("x"))
     except ValueError:
         raise ConfigError(f"loop size {loop_blocks!r} is not WxH", option="--loop-blocks") from None
+    try:
+        bmin, bmax = (float(v) for v in block_size.split("-"))
+    except ValueError:
+        raise ConfigError(f"block size {block_size!r} is not MIN-MAX", option="--block-size") from None
+    if not 20.0 <= bmin <= bmax:
+        raise ConfigError(f"block size {block_size!r}: need 20 <= MIN <= MAX", option="--block-size")
+    parts = None if route is None else tuple(p.strip() for p in route.split(",") if p.strip())
     cfg = SimConfig(
         seed=seed,
         town_seed=town_seed,
-        town=replace(TownConfig(), change_share=change_share),
+        town=replace(TownConfig(), change_share=change_share, block_min_m=bmin, block_max_m=bmax),
         lidar=LidarConfig(
             beams=beams,
             columns=columns,
@@ -82,11 +103,11 @@ def simulate_command(
             rate_hz=rate,
             quantize_m=quantize,
         ),
-        drive=DriveConfig(length_m=length, speed_mps=speed, loop_blocks=(lw, lh)),
+        drive=DriveConfig(length_m=length, speed_mps=speed, loop_blocks=(lw, lh), route=parts),
         label_noise=label_noise,
     )
     if output is not None:
-        summary = simulate(cfg, output, fmt=fmt)
+        summary = simulate(cfg, output, fmt=fmt, zstd_level=zstd_level)
         typer.echo(
             f"wrote {summary.path}: {summary.scans} scans, {summary.points} points, "
             f"{summary.duration_s:.1f} s, {summary.length_m:.0f} m"

@@ -17,16 +17,30 @@ from sgpr_logs.errors import ConfigError
 from sgpr_logs.simulation.scene import Boxes
 from sgpr_logs.simulation.town import Town, _Builder
 
+ROUTE_PARTS = ("loop-ccw", "loop-cw", "excursion", "detour")
+# Loop, excursion, loop the other way, ..., repeated until the drive is long enough.
+DEFAULT_ROUTE = (
+    "loop-ccw",
+    "excursion",
+    "loop-cw",
+    "excursion",
+    "loop-ccw",
+    "loop-ccw",
+    "excursion",
+    "loop-cw",
+)
+
 
 @dataclass(frozen=True)
 class DriveConfig:
     """Route, speed, odometry drift and traffic."""
 
     length_m: float = 2000.0
+    route: tuple[str, ...] | None = None  # parts driven once in order (None: DEFAULT_ROUTE repeated)
     speed_mps: float = 9.0
-    lane_offset_m: float = 1.4  # right of the street centre line
+    lane_offset_m: float = 1.2  # right of the street centre line
     loop_blocks: tuple[int, int] = (1, 1)  # size of the revisited loop in blocks
-    excursion_edges: tuple[int, int] = (3, 7)  # street segments per excursion before heading back
+    excursion_edges: tuple[int, int] = (5, 10)  # street segments per excursion before heading back
     turn_radius_m: float = 7.0
     lateral_accel: float = 2.0  # m/s^2, caps the speed in turns
     odom_yaw_bias: float = 5e-5  # rad per metre (std over drives): the main drift term
@@ -66,6 +80,10 @@ def _neighbours(node: tuple[int, int], lo: tuple[int, int], hi: tuple[int, int])
     return [(a, b) for a, b in out if lo[0] <= a <= hi[0] and lo[1] <= b <= hi[1]]
 
 
+def _grid_dist(node: tuple[int, int], ring: list) -> int:
+    return min(abs(node[0] - r[0]) + abs(node[1] - r[1]) for r in ring)
+
+
 def _edge(a, b) -> tuple:
     return (a, b) if a <= b else (b, a)
 
@@ -90,6 +108,31 @@ def _return_path(start, prev, goal, banned_last, lo, hi, visited, length) -> lis
             tie += 1
             heapq.heappush(heap, (cost + w, tie, nb, node, (*path, nb)))
     raise ConfigError("the street grid is too small to plan the route", option="--blocks")
+
+
+def _detour(ring: list, prev, nxt: str | None, lo, hi, rng: np.random.Generator) -> list:
+    """Once round a block next to the loop's start corner, back to it, so that the next loop part
+    can leave without a U-turn (how a drive turns round to revisit the loop the other way)."""
+    i, j = ring[0]
+    leave = {"loop-ccw": ring[1], "loop-cw": ring[-1]}.get(nxt or "")
+    options = []
+    for di, dj in ((-1, -1), (0, -1), (-1, 0), (0, 0)):
+        a, b = i + di, j + dj
+        block = [(a, b), (a + 1, b), (a + 1, b + 1), (a, b + 1)]
+        if not all(lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] for x, y in block):
+            continue
+        r = block.index((i, j))
+        ccw = block[r:] + block[:r]
+        for seq in (ccw, [ccw[0], *ccw[:0:-1]]):
+            if set(seq) == set(ring):
+                continue
+            if seq[1] != prev and seq[-1] != leave:
+                shares_edge = len(set(seq) & set(ring)) >= 2
+                options.append((not shares_edge, [*seq[1:], seq[0]]))
+    if not options:
+        raise ConfigError("no block beside the loop to turn round on", option="--route")
+    best = [seq for far, seq in options if far == min(f for f, _ in options)]  # prefer a shared street
+    return best[int(rng.integers(len(best)))]
 
 
 def plan_route(town: Town, cfg: DriveConfig, rng: np.random.Generator) -> Route:
@@ -117,30 +160,39 @@ def plan_route(town: Town, cfg: DriveConfig, rng: np.random.Generator) -> Route:
     parts: list = []
     visited: set = set()
     total = 0.0
-    pattern = ["loop-ccw", "excursion", "loop-ccw", "excursion", "loop-cw", "excursion"]
+    pattern = list(cfg.route or DEFAULT_ROUTE)
+    unknown = sorted(set(pattern) - set(ROUTE_PARTS))
+    if unknown:
+        raise ConfigError(f"unknown route parts {unknown}; use {', '.join(ROUTE_PARTS)}", option="--route")
     k = 0
-    while total < cfg.length_m:
+    while total < cfg.length_m and (cfg.route is None or k < len(pattern)):
         kind = pattern[k % len(pattern)]
         k += 1
         start = len(nodes) - 1
         prev = nodes[-2] if len(nodes) > 1 else None
+        nxt = pattern[k % len(pattern)] if (cfg.route is None or k < len(pattern)) else None
         if kind.startswith("loop"):
             seq = [*(ccw if kind == "loop-ccw" else cw)[1:], ring[0]]
             if seq[0] == prev:  # would be a U-turn: go the other way this time
                 seq = [*(cw if kind == "loop-ccw" else ccw)[1:], ring[0]]
                 kind = "loop-cw" if kind == "loop-ccw" else "loop-ccw"
+        elif kind == "detour":
+            seq = _detour(ring, prev, nxt, (0, 0), (nx - 1, ny - 1), rng)  # outer streets allowed
         else:
             here, frm = nodes[-1], prev
             walk = []
-            for _ in range(int(rng.integers(*cfg.excursion_edges))):
+            steps = int(rng.integers(*cfg.excursion_edges))
+            for step in range(steps):
                 options = [nb for nb in _neighbours(here, lo, hi) if nb != frm]
                 fresh = [nb for nb in options if _edge(here, nb) not in visited and nb not in ring]
                 pick = fresh or options
+                if step < steps // 2:  # head away from the loop first: long stretches without revisit
+                    far = [nb for nb in pick if _grid_dist(nb, ring) > _grid_dist(here, ring)]
+                    pick = far or pick
                 nb = pick[int(rng.integers(len(pick)))]
                 walk.append(nb)
                 frm, here = here, nb
             # the next loop leaves ring[0] towards ring[1] or ring[-1]; do not arrive from there
-            nxt = pattern[k % len(pattern)]
             banned = ring[1] if nxt == "loop-ccw" else ring[-1]
             back = _return_path(here, frm, ring[0], banned, lo, hi, visited, length)
             seq = walk + back[1:]
@@ -286,7 +338,8 @@ class Traffic:
     @staticmethod
     def _mover(b: _Builder, rng, s0, speed, side, t_on, t_off, lead) -> _Mover:
         start = len(b.boxes)
-        b.vehicle(rng, 0.0, 0.0, 0.0, "car", moving=True)
+        kind = str(rng.choice(["car", "truck", "other"], p=[0.88, 0.08, 0.04]))
+        b.vehicle(rng, 0.0, 0.0, 0.0, kind, moving=True)
         rows = np.array(b.boxes[start:], dtype=np.float64)
         tpl = Boxes(rows[:, 0:3], rows[:, 3:6], rows[:, 6], rows[:, 7].astype(np.uint32), rows[:, 8:10])
         return _Mover(tpl, s0, speed, side, t_on, t_off, lead)

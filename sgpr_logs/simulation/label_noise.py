@@ -16,6 +16,8 @@ from sgpr_logs.simulation import scene as sc
 CONFUSIONS: dict[int, tuple[int, ...]] = {
     sc.CAR: (sc.TRUCK, sc.OTHER_VEHICLE, sc.BUILDING),
     sc.MOVING_CAR: (sc.CAR, sc.TRUCK),
+    sc.MOVING_TRUCK: (sc.TRUCK, sc.MOVING_CAR),
+    sc.MOVING_OTHER_VEHICLE: (sc.OTHER_VEHICLE, sc.MOVING_CAR),
     sc.TRUCK: (sc.CAR, sc.OTHER_VEHICLE, sc.BUILDING),
     sc.OTHER_VEHICLE: (sc.CAR, sc.TRUCK),
     sc.ROAD: (sc.PARKING, sc.SIDEWALK),

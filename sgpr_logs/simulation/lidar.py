@@ -22,7 +22,7 @@ class LidarConfig:
     """Sensor model. Defaults: a 64-beam spinning LiDAR like an HDL-64E at 10 Hz."""
 
     beams: int = 64
-    columns: int = 1024
+    columns: int = 2048
     fov_up_deg: float = 3.0
     fov_down_deg: float = -25.0
     max_range_m: float = 80.0
@@ -31,7 +31,7 @@ class LidarConfig:
     dropout: float = 0.02  # share of returns lost at random
     occlusion_deg: float = 0.0  # blocked azimuth sector centred behind the sensor (mount, roof box)
     rate_hz: float = 10.0
-    quantize_m: float = 0.0  # round coordinates to this step (0: off); helps compression
+    quantize_m: float = 0.0  # round coordinates to this step (0: off); a power of two compresses best
 
     def elevations(self) -> np.ndarray:
         """Beam elevations in radians, lowest first."""
@@ -260,6 +260,8 @@ class Lidar:
         valid = self.col_ok[np.arange(nray) // cfg.beams] & (best_t <= reach) & (best_t >= cfg.min_range_m)
         valid &= rng.random(nray) >= cfg.dropout
         rays = np.flatnonzero(valid)
+        # ring by ring (row-major), as organised clouds are laid out; compresses better too
+        rays = rays[np.lexsort((rays // cfg.beams, rays % cfg.beams))]
         t = best_t[rays]
         d_map = dirs_map[rays]
         p_map = o[None, :] + t[:, None] * d_map
@@ -277,7 +279,9 @@ class Lidar:
             xyz = np.round(xyz / cfg.quantize_m) * cfg.quantize_m
         refl = _REFL_LUT[labels & 0xFFFF]
         inten = refl * (0.35 + 0.65 * cosi) * np.exp(-t / 200.0) + rng.normal(0.0, 0.03, rays.shape[0])
-        inten = np.round(np.clip(inten, 0.0, 1.0) * 255.0) / 255.0
+        inten = (
+            np.minimum(np.floor(np.clip(inten, 0.0, 1.0) * 256.0), 255.0) / 256.0
+        )  # 8-bit, exact in float32
         return ScanPoints(
             xyz=xyz.astype(np.float32),
             intensity=inten.astype(np.float32),

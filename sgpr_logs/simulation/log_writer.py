@@ -146,10 +146,23 @@ class _Messages:
         return bytes(self.ts.serialize_cdr(msg, msgtype))
 
 
+class _ZstdLevel:
+    """Stands in for the `zstandard` module inside mcap's writer so chunks are compressed at a
+    chosen level (mcap's Writer offers no level option; output stays standard zstd)."""
+
+    def __init__(self, level: int) -> None:
+        import zstandard
+
+        self._c = zstandard.ZstdCompressor(level=level)
+
+    def compress(self, data: bytes) -> bytes:
+        return self._c.compress(data)
+
+
 class LogWriter:
     """Context manager writing one simulated log; `fmt` is "mcap" (ROS 2) or "bag" (ROS 1)."""
 
-    def __init__(self, path: str | Path, fmt: str = "mcap") -> None:
+    def __init__(self, path: str | Path, fmt: str = "mcap", zstd_level: int | None = None) -> None:
         if fmt not in ("mcap", "bag"):
             raise ConfigError(f"unknown log format {fmt!r}; choose mcap or bag", option="--format")
         self.path = Path(path)
@@ -158,6 +171,9 @@ class LogWriter:
             raise ConfigError("output folder does not exist", path=self.path.parent, option="-o")
         self.tmp = self.path.with_name(f".{self.path.name}.partial")
         self.msgs = _Messages(1 if fmt == "bag" else 2)
+        if zstd_level is not None and not 1 <= zstd_level <= 22:
+            raise ConfigError(f"zstd level {zstd_level} outside 1..22", option="--zstd-level")
+        self.zstd_level = zstd_level
         self._pending: list[tuple[int, int, str, bytes]] = []
 
     def __enter__(self) -> LogWriter:
@@ -174,6 +190,11 @@ class LogWriter:
                 index_types=IndexType.ALL,
                 enable_crcs=True,
             )
+            if self.zstd_level is not None:
+                import mcap.writer
+
+                self._saved_zstd = mcap.writer.zstandard
+                mcap.writer.zstandard = _ZstdLevel(self.zstd_level)
             self._w.start(profile="ros2", library=_LIBRARY)
             self._channels: dict[str, int] = {}
             for topic in _TOPIC_ORDER:
@@ -219,8 +240,14 @@ class LogWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if self.fmt == "mcap":
-            self._w.finish()
-            self._fh.close()
+            try:
+                self._w.finish()
+            finally:
+                self._fh.close()
+                if self.zstd_level is not None:
+                    import mcap.writer
+
+                    mcap.writer.zstandard = self._saved_zstd
         else:
             self._w.close()
         if exc_type is None:

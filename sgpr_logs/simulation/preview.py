@@ -107,7 +107,7 @@ def render_preview(config, path: str | Path, scan: int | None = None) -> None:
     ax1.set_aspect("equal")
     ax1.set_xlim(-lim, lim)
     ax1.set_ylim(-lim, lim)
-    ax1.set_facecolor("black")
+    ax1.set_facecolor("white")
     ax1.set_title(f"scan {scan}: {pts.xyz.shape[0]} points, lidar frame (x forward)")
     present = sorted({int(c) for c in np.unique(cls)} & set(NAMES))
     for c in present:

@@ -154,7 +154,9 @@ def _twists(T: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
     return out
 
 
-def simulate(config: SimConfig, output: str | Path, fmt: str = "mcap") -> SimSummary:
+def simulate(
+    config: SimConfig, output: str | Path, fmt: str = "mcap", zstd_level: int | None = None
+) -> SimSummary:
     """Write the drive as a log (`fmt` "mcap": ROS 2 MCAP, "bag": ROS 1 bag) with the topics in
     docs/internals.md "Simulator logs". Same config, same bytes."""
     from sgpr_logs.simulation import log_writer as lw
@@ -167,7 +169,7 @@ def simulate(config: SimConfig, output: str | Path, fmt: str = "mcap") -> SimSum
     scan_at = {int(p): k for k, p in enumerate(d.scan_index)}
     cast = sweeps(world)
     points = 0
-    with lw.LogWriter(output, fmt) as w:
+    with lw.LogWriter(output, fmt, zstd_level=zstd_level) as w:
         m = w.msgs
         w.write(
             lw.TF_STATIC_TOPIC,

@@ -25,9 +25,9 @@ class TownConfig:
     streets_y: int = 6  # east-west streets
     block_min_m: float = 70.0
     block_max_m: float = 125.0
-    style_weights: tuple[float, float, float, float] = (0.5, 0.2, 0.15, 0.15)
+    style_weights: tuple[float, float, float, float] = (0.5, 0.25, 0.1, 0.15)
     repeated_block_share: float = 0.25  # blocks that copy another block's layout seed
-    parked_occupancy: tuple[float, float] = (0.6, 0.95)
+    parked_occupancy: tuple[float, float] = (0.5, 0.9)
     change_share: float = 0.3  # parked vehicles that appear, vanish or move during the drive
     raster_resolution_m: float = 0.25
     margin_m: float = 90.0
@@ -104,10 +104,10 @@ class _Builder:
         self.ell.append((x, y, z, rx, ry, rz, int(sc.make_label(cls))))
 
     def tree(self, rng, x, y, scale=1.0) -> None:
-        trunk_r = rng.uniform(0.12, 0.28) * scale
-        base = rng.uniform(2.0, 3.5) * scale
-        rxy = rng.uniform(1.8, 3.6) * scale
-        rz = rng.uniform(1.4, 2.8) * scale
+        trunk_r = rng.uniform(0.15, 0.32) * scale
+        base = rng.uniform(1.1, 2.6) * scale
+        rxy = rng.uniform(2.0, 4.0) * scale
+        rz = rng.uniform(1.8, 3.2) * scale
         self.cylinder(x, y, 0.0, base + rz * 0.6, trunk_r, sc.TRUNK)
         self.ellipsoid(
             x + rng.normal(0, 0.2),
@@ -120,7 +120,7 @@ class _Builder:
         )
 
     def bush(self, rng, x, y) -> None:
-        r = rng.uniform(0.6, 1.6)
+        r = rng.uniform(0.7, 1.8)
         self.ellipsoid(x, y, r * 0.55, r, r * rng.uniform(0.7, 1.3), r * rng.uniform(0.5, 0.9), sc.VEGETATION)
 
     def vehicle(self, rng, x, y, yaw, kind: str, present=(0.0, 2.0), moving: bool = False) -> None:
@@ -147,13 +147,13 @@ class _Builder:
         elif kind == "truck":
             L, W, H = rng.uniform(6.5, 9.5), rng.uniform(2.3, 2.5), rng.uniform(2.8, 3.6)
             c, s = np.cos(yaw), np.sin(yaw)
-            self.box(x - c * 1.1, y - s * 1.1, 0.45, L - 2.2, W, H - 0.45, yaw, sc.TRUCK, inst, present)
-            self.box(
-                x + c * (L / 2 - 1.0), y + s * (L / 2 - 1.0), 0.45, 2.0, W, 2.4, yaw, sc.TRUCK, inst, present
-            )
+            cls = sc.MOVING_TRUCK if moving else sc.TRUCK
+            self.box(x - c * 1.1, y - s * 1.1, 0.45, L - 2.2, W, H - 0.45, yaw, cls, inst, present)
+            self.box(x + c * (L / 2 - 1.0), y + s * (L / 2 - 1.0), 0.45, 2.0, W, 2.4, yaw, cls, inst, present)
         else:  # other-vehicle: vans, trailers, caravans
             L, W, H = rng.uniform(4.8, 6.5), rng.uniform(1.9, 2.2), rng.uniform(2.0, 2.7)
-            self.box(x, y, 0.3, L, W, H - 0.3, yaw, sc.OTHER_VEHICLE, inst, present)
+            cls = sc.MOVING_OTHER_VEHICLE if moving else sc.OTHER_VEHICLE
+            self.box(x, y, 0.3, L, W, H - 0.3, yaw, cls, inst, present)
 
     def pole(self, x, y, h, r=0.1) -> None:
         self.cylinder(x, y, 0.0, h, r, sc.POLE)
@@ -203,12 +203,12 @@ def _street(rng: np.random.Generator, axis: int, coord: float, cfg: TownConfig) 
     return Street(
         axis=axis,
         coord=coord,
-        half_road=float(rng.choice([3.0, 3.25, 3.5])),
+        half_road=float(rng.choice([2.75, 3.0, 3.25])),
         parking=parking,
-        verge=float(rng.choice([0.0, 0.0, 1.2, 2.0])),
-        sidewalk=float(rng.uniform(2.0, 3.5)),
-        tree_spacing=float(rng.uniform(8.0, 16.0)) if rng.random() < 0.65 else 0.0,
-        occupancy=float(rng.uniform(*cfg.parked_occupancy)) if parking else 0.25,
+        verge=float(rng.choice([0.0, 0.0, 0.0, 0.0, 1.2])),
+        sidewalk=float(rng.uniform(2.5, 4.5)),
+        tree_spacing=float(rng.uniform(8.0, 15.0)) if rng.random() < 0.65 else 0.0,
+        occupancy=float(rng.uniform(*cfg.parked_occupancy)) * (1.0 if parking else 0.6),
     )
 
 
@@ -266,19 +266,25 @@ def _furnish_street_side(
     st = side.street
     curb_v = -(st.verge + st.sidewalk)  # v of the curb line (block edge is v = 0)
     L = side.length
-    # Street trees in the verge or at the sidewalk's curb edge.
+    # Street trees in the verge, at the sidewalk's curb edge, or in pits between parking bays
+    # (then no car parks there).
+    lane_v = -(st.verge + st.sidewalk) - (st.parking / 2 if st.parking else 1.1)
+    in_lane = st.parking > 0 and rng.random() < 0.5
+    blocked = list(driveways)
     if st.tree_spacing > 0:
         u = rng.uniform(2.0, st.tree_spacing)
         while u < L - 2.0:
             if not any(d0 - 1.0 < u < d1 + 1.0 for d0, d1 in driveways):
-                v = curb_v + (st.verge / 2 if st.verge else 0.7)
-                b.tree(rng, *side.at(u + rng.normal(0, 0.4), v))
+                v = lane_v if in_lane else curb_v + (st.verge / 2 if st.verge else 0.7)
+                b.tree(rng, *side.at(u + rng.normal(0, 0.2), v))
+                if in_lane:
+                    blocked.append((u - 0.6, u + 0.6))
             u += st.tree_spacing * rng.uniform(0.8, 1.25)
     # Light poles at the curb.
     u = rng.uniform(3.0, 20.0)
     while u < L - 3.0:
         b.pole(*side.at(u, curb_v + 0.35), rng.uniform(5.5, 8.5), rng.uniform(0.08, 0.13))
-        u += rng.uniform(25.0, 45.0)
+        u += rng.uniform(18.0, 35.0)
     # Signs near the corners.
     for u in (rng.uniform(1.5, 6.0), L - rng.uniform(1.5, 6.0)):
         if rng.random() < 0.35:
@@ -291,14 +297,13 @@ def _furnish_street_side(
         x, y = side.at(rng.uniform(0, L), -rng.uniform(0.3, st.sidewalk - 0.3))
         b.cylinder(x, y, 0.12, rng.uniform(1.55, 1.9), 0.25, sc.PERSON, b.instance())
     # Parked vehicles along the curb, in the parking lane or on the road edge.
-    lane_v = -(st.verge + st.sidewalk) - (st.parking / 2 if st.parking else 1.1)
     u = rng.uniform(4.0, 9.0)
     while u < L - 6.0:
-        kind = rng.choice(["car", "truck", "other"], p=[0.93, 0.03, 0.04])
+        kind = rng.choice(["car", "truck", "other"], p=[0.973, 0.015, 0.012])
         length = {"car": 4.6, "truck": 8.5, "other": 5.8}[kind]
         centre = u + length / 2
         clear = not any(
-            d0 - 1.0 < centre + length / 2 and centre - length / 2 < d1 + 1.0 for d0, d1 in driveways
+            d0 - 1.0 < centre + length / 2 and centre - length / 2 < d1 + 1.0 for d0, d1 in blocked
         )
         if clear and rng.random() < st.occupancy:
             spans = _change_span(rng, cfg.change_share)
@@ -310,7 +315,7 @@ def _furnish_street_side(
         elif clear and rng.random() < cfg.change_share * 0.3:
             x, y = side.at(centre, lane_v)
             b.vehicle(rng, x, y, side.yaw, "car", present=(float(rng.uniform(0.1, 0.9)), 2.0))
-        u += length + rng.uniform(0.6, 2.5)
+        u += length + rng.uniform(0.5, 1.8)
 
 
 def _residential_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: float) -> list[tuple]:
@@ -319,14 +324,16 @@ def _residential_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: flo
     st = side.street
     u = rng.uniform(0.0, 6.0)
     while u < side.length - 10.0:
-        lot = rng.uniform(13.0, 24.0)
-        gap = rng.uniform(3.0, 8.0)
+        lot = rng.uniform(12.0, 22.0)
+        gap = rng.uniform(2.5, 6.0)
         w = min(lot - gap, side.length - u - 2.0)
-        setback = rng.uniform(3.0, 8.0)
-        depth = min(rng.uniform(8.0, 13.0), depth_max - setback)
+        setback = rng.uniform(1.5, 5.5)
+        depth = min(rng.uniform(9.0, 14.0), depth_max - setback)
         if w > 6.0 and depth > 5.0:
             x, y = side.at(u + gap / 2 + w / 2, setback + depth / 2)
-            b.box(x, y, 0.0, w, depth, rng.uniform(4.5, 9.5), side.yaw, sc.BUILDING)
+            b.box(x, y, 0.0, w, depth, rng.uniform(6.0, 13.0), side.yaw, sc.BUILDING)
+        if rng.random() < 0.45:  # paved front yard
+            side.rect(p, u, u + lot, 0.0, setback, sc.SIDEWALK, 0.12)
         has_drive = rng.random() < 0.6
         if has_drive:
             d0 = u + gap / 2 - 3.4 if rng.random() < 0.5 else u + gap / 2 + w + 0.2
@@ -334,7 +341,7 @@ def _residential_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: flo
             driveways.append((d0, d0 + 3.2))
             side.rect(p, d0, d0 + 3.2, -(st.verge + st.sidewalk), setback + 3.0, sc.ROAD, 0.05)
         style = rng.random()
-        if style < 0.35:  # front fence with a gate
+        if style < 0.12:  # front fence with a gate
             fu0, fu1 = u, u + lot
             if has_drive:
                 d0, d1 = driveways[-1]
@@ -346,19 +353,18 @@ def _residential_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: flo
                 if s1 - s0 > 1.0:
                     x, y = side.at((s0 + s1) / 2, 0.4)
                     b.box(x, y, 0.12, s1 - s0, 0.08, h, side.yaw, sc.FENCE)
-        elif style < 0.55:  # hedge
-            x, y = side.at(u + lot * 0.35, 0.8)
-            b.box(
-                x, y, 0.12, lot * 0.6, rng.uniform(0.6, 1.0), rng.uniform(0.8, 1.8), side.yaw, sc.VEGETATION
-            )
-        if rng.random() < 0.3:  # side fence between lots
+        elif style < 0.75:  # hedge along the front, cut at the driveway
+            span = lot * rng.uniform(0.5, 0.8)
+            x, y = side.at(u + lot - span / 2 - 0.5, rng.uniform(0.6, 1.2))
+            b.box(x, y, 0.12, span, rng.uniform(0.7, 1.3), rng.uniform(1.0, 2.3), side.yaw, sc.VEGETATION)
+        if rng.random() < 0.15:  # side fence between lots
             x, y = side.at(u + lot, setback / 2 + depth / 2)
             b.box(x, y, 0.12, 0.08, setback + depth, rng.uniform(1.2, 1.9), side.yaw, sc.FENCE)
-        for _ in range(rng.integers(0, 3)):
+        for _ in range(rng.integers(1, 5)):
             b.bush(rng, *side.at(u + rng.uniform(1.0, lot - 1.0), rng.uniform(1.0, max(1.2, setback - 1.0))))
         if rng.random() < 0.45:
             b.tree(rng, *side.at(u + rng.uniform(1.0, lot - 1.0), rng.uniform(1.5, setback + 0.5)))
-        if rng.random() < 0.3:  # car in the driveway or yard
+        if rng.random() < 0.4:  # car in the driveway or yard
             d0, d1 = driveways[-1] if has_drive else (u + 1.0, u + 3.0)
             b.vehicle(
                 rng, *side.at((d0 + d1) / 2, setback + rng.uniform(-1.0, 1.0)), side.yaw + np.pi / 2, "car"
@@ -415,7 +421,7 @@ def _industrial_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: floa
                 x, y = side.at((s0 + s1) / 2, 0.3)
                 b.box(x, y, 0.0, s1 - s0, 0.06, h, side.yaw, sc.FENCE)
         for _ in range(rng.integers(0, 3)):
-            kind = rng.choice(["truck", "other", "car"], p=[0.4, 0.3, 0.3])
+            kind = rng.choice(["truck", "other", "car"], p=[0.3, 0.15, 0.55])
             b.vehicle(
                 rng,
                 *side.at(u + rng.uniform(4.0, w - 4.0), yard * rng.uniform(0.35, 0.65)),
@@ -440,7 +446,7 @@ def _park_block(b: _Builder, p: _Painter, rng, x0, y0, x1, y1, sides: list[_Side
             b.tree(rng, float(q[0]), float(q[1]), scale=rng.uniform(0.9, 1.3))
     for _ in range(int(n * 0.4)):
         b.bush(rng, float(rng.uniform(x0 + 1, x1 - 1)), float(rng.uniform(y0 + 1, y1 - 1)))
-    if rng.random() < 0.6:
+    if rng.random() < 0.3:
         h = rng.uniform(1.0, 1.8)
         for s in sides:
             u = 0.0
@@ -488,7 +494,9 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
         y0, y1 = ys[j] + sy[j].outer, ys[j + 1] - sy[j + 1].outer
         sides = _block_sides(x0, y0, x1, y1, sx[i], sx[i + 1], sy[j], sy[j + 1])
         style = BLOCK_STYLES[styles[i, j]]
-        painter.rect(x0, y0, x1, y1, sc.TERRAIN, 0.15)
+        # block interiors: gardens, or paved courtyards and car parks
+        paved = style == "industrial" or (style != "park" and brng.random() < 0.5)
+        painter.rect(x0, y0, x1, y1, sc.PARKING if paved else sc.TERRAIN, 0.15)
         if style == "park":
             _park_block(b, painter, brng, x0, y0, x1, y1, sides)
             drives = [[] for _ in sides]
@@ -502,14 +510,17 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
             for k, s in enumerate(sides):
                 depth_max = ((x1 - x0) if k % 2 else (y1 - y0)) / 2 - 1.0
                 if k % 2:  # east/west sides skip the corners taken by the south/north sides
-                    s = _Side(s.origin + s.along * 16.0, s.along, s.inward, s.length - 32.0, s.street)
+                    cut = min(16.0, 0.3 * s.length)
+                    s = _Side(s.origin + s.along * cut, s.along, s.inward, s.length - 2 * cut, s.street)
                 drives.append(fill(b, painter, brng, s, depth_max) if s.length > 12 else [])
                 sides[k] = s
             if style == "residential":  # back gardens
                 for _ in range(brng.integers(1, 5)):
-                    b.tree(brng, float(brng.uniform(x0 + 15, x1 - 15)), float(brng.uniform(y0 + 15, y1 - 15)))
+                    mx, my = min(15.0, (x1 - x0) / 2), min(15.0, (y1 - y0) / 2)
+                    b.tree(brng, float(brng.uniform(x0 + mx, x1 - mx)), float(brng.uniform(y0 + my, y1 - my)))
         for k, s in enumerate(sides):
-            _furnish_street_side(b, painter, brng, s, cfg, drives[k])
+            if s.length > 4.0:
+                _furnish_street_side(b, painter, brng, s, cfg, drives[k])
 
     # Sidewalks and verges of every street, then carriageways on top (they cut the sidewalks at
     # intersections), then the driveways painted before stay only where no road overwrote them.
