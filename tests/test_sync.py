@@ -130,3 +130,20 @@ def test_odometry_child_not_linked_to_cloud_frame_warns_and_uses_identity(tmp_pa
     assert len(out) == 2
     np.testing.assert_allclose(out[0].pose, np.eye(4))
     assert "does not link" in caplog.text
+
+
+def test_empty_cloud_is_a_scan_but_not_a_posed_scan(tmp_path, caplog):
+    from reader_log_fixtures import PC2, xyz_label_cloud
+
+    msgs = sim_messages(n_scans=3)
+    stamp = T0 + 250_000_000
+    empty = xyz_label_cloud(stamp, "lidar", np.zeros((0, 3), np.float32), np.zeros(0, np.uint32))
+    msgs.append(Msg("/lidar/points", PC2, stamp + 5000, empty))
+    path = write_log(tmp_path / "e.mcap", "mcap", msgs)
+    with open_log(path) as log:
+        scans = list(log.scans())
+        with caplog.at_level(logging.WARNING):
+            posed = list(posed_scans(log))
+    assert [s.num_points for s in scans].count(0) == 1 and len(scans) == 4
+    assert len(posed) == 3 and all(p.scan.num_points == 200 for p in posed)
+    assert "1 empty clouds skipped" in caplog.text
