@@ -219,42 +219,45 @@ def build_graph(
         raise LabelError(
             f"{labels.size} labels for {len(xyz)} points", option="--label-topic or --label-field"
         )
-    xyz = xyz[:, :3]
+    # Points as (3, N) rows throughout: numpy reduces and gathers (np.take / np.compress) rows
+    # of a C-contiguous array many times faster than columns of an (N, 3) array.
+    xt = np.ascontiguousarray(xyz[:, :3].T)
     raw_class, instance = label_map.split(labels)
     node = label_map.node_table[raw_class]
     ground = label_map.ground_table[raw_class]
-    if not np.isfinite(xyz).all():  # Scan rows are finite already; arrays from elsewhere may not be
-        finite = np.isfinite(xyz).all(axis=1)
+    if not np.isfinite(xt).all():  # Scan rows are finite already; arrays from elsewhere may not be
+        finite = np.isfinite(xt).all(axis=0)
         node = np.where(finite, node, -1)
         ground &= finite
-    height, rotation = estimate_ground(xyz, config, mask=ground)
+    height, rotation = _ground_plane(xt, np.flatnonzero(ground), config)
 
     idx = np.flatnonzero(node >= 0)
     if idx.size == 0:
         return replace(SemanticGraph.empty(), ground_height=height, gravity_rotation=rotation)
-    rows = np.ascontiguousarray(xyz[idx].T, dtype=np.float64)  # (3, n): numpy's fast layout here
-    cls = node[idx].astype(np.int64)
-    inst = instance[idx]
+    rows = np.take(xt, idx, axis=1).astype(np.float64)
+    cls = np.take(node, idx).astype(np.int64)
+    inst = np.take(instance, idx)
 
     # Classes split by instance: those listed whose points carry at least one instance id here.
     has_id = inst != 0
     split = np.zeros(NUM_NODE_CLASSES, dtype=bool)
     split[list(config.instance_classes)] = True
-    split &= np.bincount(cls[has_id], minlength=NUM_NODE_CLASSES) > 0
-    by_instance = split[cls] & has_id
+    split &= np.bincount(np.compress(has_id, cls), minlength=NUM_NODE_CLASSES) > 0
+    by_instance = np.take(split, cls) & has_id
 
     cluster = np.empty(len(idx), dtype=np.int64)
-    euclid = ~by_instance
+    e_idx = np.flatnonzero(~by_instance)
     tol = np.asarray(config.tolerance_m, dtype=np.float64)
     n_euclid = 0
-    if euclid.any():
-        comp = _euclidean_clusters(np.ascontiguousarray(rows[:, euclid]), cls[euclid], tol)
-        cluster[euclid] = comp
-        n_euclid = int(comp.max()) + 1 if comp.size else 0
-    if by_instance.any():
-        key = (cls[by_instance] << 32) | inst[by_instance].astype(np.int64)
+    if e_idx.size:
+        comp = _euclidean_clusters(np.take(rows, e_idx, axis=1), np.take(cls, e_idx), tol)
+        cluster[e_idx] = comp
+        n_euclid = int(comp.max()) + 1
+    i_idx = np.flatnonzero(by_instance)
+    if i_idx.size:
+        key = (np.take(cls, i_idx) << 32) | np.take(inst, i_idx).astype(np.int64)
         _, inv = np.unique(key, return_inverse=True)
-        cluster[by_instance] = inv.reshape(-1) + n_euclid
+        cluster[i_idx] = inv.reshape(-1) + n_euclid
 
     n_clusters = int(cluster.max()) + 1
     counts = np.bincount(cluster, minlength=n_clusters)
@@ -313,9 +316,10 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
     cells[0] += groups * (int(cells[0].max()) + 8)  # classes side by side, never within reach
 
     dims = cells.max(axis=1) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
+    volume = float(dims[0]) * float(dims[1]) * float(dims[2])
+    if volume < 2.0**62:
         key = (cells[0] * dims[1] + cells[1]) * dims[2] + cells[2]
-        order = np.argsort(key)
+        order = np.argsort(key.astype(np.uint32) if volume < 2.0**32 else key)  # 32 bits sort faster
         sorted_key = key[order]
         new_cell = np.empty(n, dtype=bool)
         new_cell[0] = True
@@ -329,25 +333,27 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
     first = np.flatnonzero(new_cell)
     n_cells = len(first)
     cell_of = np.cumsum(new_cell) - 1  # cell of each point, in sorted order
-    q = scaled[:, order]
+    q = np.take(scaled, order, axis=1)
     lo = np.minimum.reduceat(q, first, axis=1)
     hi = np.maximum.reduceat(q, first, axis=1)
-    rep = q[:, first]
+    rep = np.take(q, first, axis=1)
 
-    cell_xyz = np.ascontiguousarray(cells[:, order[first]].T, dtype=np.float64)
+    cell_xyz = np.take(cells, np.take(order, first), axis=1).T.astype(np.float64)
     pairs = cKDTree(cell_xyz).query_pairs(2.0, p=np.inf, output_type="ndarray")
-    a, b = pairs[:, 0], pairs[:, 1]
-    gap = np.maximum(np.maximum(lo[:, a] - hi[:, b], lo[:, b] - hi[:, a]), 0.0)
+    a, b = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+    lo_a, hi_a, lo_b, hi_b = (np.take(v, i, axis=1) for v, i in ((lo, a), (hi, a), (lo, b), (hi, b)))
+    gap = np.maximum(np.maximum(lo_a - hi_b, lo_b - hi_a), 0.0)
     near = _sq_norm(gap) <= 1.0
-    a, b = a[near], b[near]
-    span = np.maximum(hi[:, a] - lo[:, b], hi[:, b] - lo[:, a])
-    certain = (_sq_norm(span) <= 1.0) | (_sq_norm(rep[:, a] - rep[:, b]) <= 1.0)
-    ea, eb = a[certain], b[certain]
+    span = np.maximum(hi_a - lo_b, hi_b - lo_a)
+    d_rep = np.take(rep, a, axis=1) - np.take(rep, b, axis=1)
+    certain = near & ((_sq_norm(span) <= 1.0) | (_sq_norm(d_rep) <= 1.0))
+    ea, eb = np.compress(certain, a), np.compress(certain, b)
     label = _components(n_cells, ea, eb)
 
-    ua, ub = a[~certain], b[~certain]
-    open_pair = label[ua] != label[ub]
-    ua, ub = ua[open_pair], ub[open_pair]
+    undecided = near & ~certain
+    ua, ub = np.compress(undecided, a), np.compress(undecided, b)
+    open_pair = np.take(label, ua) != np.take(label, ub)
+    ua, ub = np.compress(open_pair, ua), np.compress(open_pair, ub)
     if len(ua):
         counts = np.diff(np.append(first, n))
         linked = _pairs_within_one(ua, ub, first, counts, q, lo, hi)
@@ -376,12 +382,12 @@ def _points_near_box(
     reps = counts[cells]
     pair = np.repeat(np.arange(len(cells)), reps)
     offset = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
-    idx = first[cells][pair] + offset
-    other = others[pair]
-    p = q[:, idx]
-    d = np.maximum(np.maximum(lo[:, other] - p, p - hi[:, other]), 0.0)
+    idx = np.take(np.take(first, cells), pair) + offset
+    other = np.take(others, pair)
+    p = np.take(q, idx, axis=1)
+    d = np.maximum(np.maximum(np.take(lo, other, axis=1) - p, p - np.take(hi, other, axis=1)), 0.0)
     keep = _sq_norm(d) <= 1.0
-    return idx[keep], pair[keep]
+    return np.compress(keep, idx), np.compress(keep, pair)
 
 
 _CROSS_CHUNK = 1 << 20  # point pairs compared at once (bounds the memory of the exact check)
@@ -420,10 +426,10 @@ def _pairs_within_one(
         reps = per_point[lo_point:hi_point]
         a_local = np.repeat(np.arange(lo_point, hi_point), reps)
         within = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
-        b_local = start_b[pa[a_local]] + within
-        d = q[:, ia[a_local]] - q[:, ib[b_local]]
+        b_local = np.take(start_b, np.take(pa, a_local)) + within
+        d = np.take(q, np.take(ia, a_local), axis=1) - np.take(q, np.take(ib, b_local), axis=1)
         hit = _sq_norm(d) <= 1.0
-        linked[pa[a_local[hit]]] = True
+        linked[np.take(pa, np.compress(hit, a_local))] = True
         lo_point = hi_point
     del na
     return linked
@@ -434,30 +440,29 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return connected_components(graph, directed=False)[1].astype(np.int64)
 
 
-def estimate_ground(
-    ground_xyz: np.ndarray, config: GraphConfig | None = None, mask: np.ndarray | None = None
-) -> tuple[float, np.ndarray]:
-    """(ground_height, gravity_rotation) from ground-labelled points; (nan, identity) if unknown.
-
-    `mask` selects the ground points of `ground_xyz` (saves copying them out of a whole scan).
+def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -> tuple[float, np.ndarray]:
+    """(ground_height, gravity_rotation) from ground-labelled points (N, 3); (nan, identity) if unknown.
 
     A plane is fitted to the ground points within `ground_radius_m` (horizontal) of the sensor:
     RANSAC over seeded point triples, then least squares (smallest principal axis) on the inliers,
     twice, all on a seeded subsample of at most 4096 points. Planes tilted more than
     `ground_max_tilt_deg` are rejected.
     """
-    config = _DEFAULT_CONFIG if config is None else config
+    xt = np.ascontiguousarray(np.asarray(ground_xyz).reshape(-1, 3).T)
+    return _ground_plane(xt, np.arange(xt.shape[1]), _DEFAULT_CONFIG if config is None else config)
+
+
+def _ground_plane(xt: np.ndarray, candidates: np.ndarray, config: GraphConfig) -> tuple[float, np.ndarray]:
+    """`estimate_ground` of the points `candidates` of the (3, N) rows `xt`."""
     identity = np.eye(3)
-    xyz = np.asarray(ground_xyz).reshape(-1, 3)
-    near = np.arange(len(xyz)) if mask is None else np.flatnonzero(mask)
-    x, y = xyz[near, 0], xyz[near, 1]
-    near = near[x * x + y * y <= config.ground_radius_m**2]
+    x, y = np.take(xt[0], candidates), np.take(xt[1], candidates)
+    near = np.compress(x * x + y * y <= config.ground_radius_m**2, candidates)
     if len(near) < max(config.ground_min_points, 3):
         return float("nan"), identity
     rng = np.random.default_rng(config.seed)
     if len(near) > _GROUND_SAMPLE:  # a seeded subsample is plenty for three plane parameters
-        near = near[np.sort(rng.choice(len(near), size=_GROUND_SAMPLE, replace=False))]
-    p = np.ascontiguousarray(xyz[near].T, dtype=np.float64)  # (3, n) rows: fast reductions
+        near = np.take(near, np.sort(rng.choice(len(near), size=_GROUND_SAMPLE, replace=False)))
+    p = np.take(xt, near, axis=1).astype(np.float64)
     tri = p[:, rng.integers(0, p.shape[1], size=(3, 64))]  # (3 xyz, 3 corners, 64 hypotheses)
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], axis=0)
     length = np.sqrt(_sq_norm(normals))
@@ -474,7 +479,7 @@ def estimate_ground(
     best = int(np.argmax(support))
     n, d = normals[:, best], offsets[best]
     for _ in range(2):
-        inl = p[:, np.abs(n @ p + d) < config.ground_inlier_m]
+        inl = np.compress(np.abs(n @ p + d) < config.ground_inlier_m, p, axis=1)
         if inl.shape[1] < 3:
             break
         centre = inl.mean(axis=1)

@@ -282,3 +282,20 @@ def test_real_semantickitti_scans(shared_data: Path, frame: str, nodes: int):
     assert counts[cls("car")] >= 10 and counts[cls("building")] >= 5 and counts[cls("vegetation")] >= 5
     assert -1.9 < g.ground_height < -1.6  # HDL-64E about 1.73 m above the road
     assert g.gravity_rotation[2, 2] > np.cos(np.radians(3))
+
+
+def test_exact_check_in_small_chunks_gives_the_same_clusters(monkeypatch):
+    import sgpr_logs.semantic_graph as sg
+
+    rng = np.random.default_rng(11)
+    points = rng.uniform(-3, 3, size=(2500, 3)) * [1, 1, 0.2]
+    groups = np.zeros(len(points), dtype=np.int64)
+    tol = np.array([0.12])
+    expected = euclidean_clusters(points, groups, tol)
+    monkeypatch.setattr(sg, "_CROSS_CHUNK", 7)
+    got = euclidean_clusters(points, groups, tol)
+
+    def as_sets(lab: np.ndarray) -> list[frozenset]:
+        return sorted((frozenset(np.flatnonzero(lab == c).tolist()) for c in np.unique(lab)), key=min)
+
+    assert as_sets(got) == as_sets(expected) == brute_force(points, groups, tol)
