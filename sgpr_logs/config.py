@@ -37,6 +37,8 @@ class DetectConfig:
     keyframe_distance_m: float | None = 1.0
     keyframe_angle_deg: float | None = None
     keyframe_time_s: float | None = None
+    # Taxonomy of the labels: None (SemanticKITTI), a built-in name or a YAML label map path.
+    label_map: str | None = None
     # Model: weights path (None: the shipped default) and how the two pair orders are combined.
     weights: str | None = None
     score_order: str | None = None  # None: the model's own pair order (see the model section)
@@ -111,7 +113,7 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
         "pair_time_gap_s": (int, float),
         "read": (dict,),
     }
-    optional = {"keyframe_distance_m", "keyframe_angle_deg", "keyframe_time_s", "weights"}
+    optional = {"keyframe_distance_m", "keyframe_angle_deg", "keyframe_time_s", "weights", "label_map"}
     for name, allowed in types.items():
         value = getattr(cfg, name)
         bad_bool = isinstance(value, bool) and bool not in allowed
@@ -125,7 +127,7 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
         value = getattr(cfg, name)
         if value is None:
             continue
-        if name == "weights":
+        if name in ("weights", "label_map"):
             _check(isinstance(value, (str, Path)), name, f"expected a path, got {value!r}", path)
         else:
             _check(

@@ -95,10 +95,12 @@ def _real_keyframer(cfg: DetectConfig) -> Callable[[Any], bool]:
 
 
 def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
+    from sgpr_logs.label_maps import LabelMap
     from sgpr_logs.semantic_graph import GraphConfig, build_graph
 
     gcfg = GraphConfig()
-    return lambda xyz, labels: build_graph(xyz, labels, gcfg)
+    label_map = LabelMap.resolve(cfg.label_map)
+    return lambda xyz, labels: build_graph(xyz, labels, gcfg, label_map=label_map)
 
 
 def _real_load_model(cfg: DetectConfig):

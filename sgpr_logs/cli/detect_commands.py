@@ -151,6 +151,39 @@ def detect(
             rich_help_panel=_DETECT,
         ),
     ] = None,
+    keyframe_angle: Annotated[
+        Optional[float],  # noqa: UP045
+        typer.Option(
+            "--keyframe-angle",
+            help="Degrees of turn that also make a keyframe (default off).",
+            rich_help_panel=_DETECT,
+        ),
+    ] = None,
+    keyframe_time: Annotated[
+        Optional[float],  # noqa: UP045
+        typer.Option(
+            "--keyframe-time",
+            help="Seconds that also make a keyframe (default off).",
+            rich_help_panel=_DETECT,
+        ),
+    ] = None,
+    nms_radius: Annotated[
+        Optional[float],  # noqa: UP045
+        typer.Option(
+            "--nms-radius",
+            help="Metres of travel within which weaker duplicate loops are suppressed (default 5; 0 off).",
+            rich_help_panel=_DETECT,
+        ),
+    ] = None,
+    label_map: Annotated[
+        Optional[str],  # noqa: UP045
+        typer.Option(
+            "--label-map",
+            help="Taxonomy of the labels: semantickitti (default), "
+            "semantickitti-train, nuscenes-lidarseg, waymo-segmentation or a YAML file.",
+            rich_help_panel=_DETECT,
+        ),
+    ] = None,
     weights: Annotated[
         Optional[Path],  # noqa: UP045
         typer.Option(
@@ -217,6 +250,10 @@ def detect(
         "time_window_s": time_window,
         "distance_window_m": distance_window,
         "keyframe_distance_m": keyframe_distance,
+        "keyframe_angle_deg": keyframe_angle,
+        "keyframe_time_s": keyframe_time,
+        "nms_radius_m": nms_radius,
+        "label_map": label_map,
         "weights": None if weights is None else str(weights.expanduser().resolve()),
         "score_order": score_order,
         "geometry_check": geometry_check,
