@@ -310,7 +310,7 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
     n = rows.shape[1]
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    scaled = rows * (1.0 / tolerance[groups])
+    scaled = rows * np.take(1.0 / tolerance, groups)
     scaled -= scaled.min(axis=1)[:, None]
     cells = np.multiply(scaled, 1.0 / _CELL, order="C").astype(np.int64)  # >= 0: truncation is floor
     cells[0] += groups * (int(cells[0].max()) + 8)  # classes side by side, never within reach
@@ -410,7 +410,6 @@ def _pairs_within_one(
     m = len(ua)
     ia, pa = _points_near_box(ua, ub, first, counts, q, lo, hi)
     ib, pb = _points_near_box(ub, ua, first, counts, q, lo, hi)
-    na = np.bincount(pa, minlength=m)
     nb = np.bincount(pb, minlength=m)
     start_b = np.cumsum(nb) - nb
     linked = np.zeros(m, dtype=bool)
@@ -431,7 +430,6 @@ def _pairs_within_one(
         hit = _sq_norm(d) <= 1.0
         linked[np.take(pa, np.compress(hit, a_local))] = True
         lo_point = hi_point
-    del na
     return linked
 
 
