@@ -189,11 +189,17 @@ def main() -> None:
         )
         for name, path in paths.items():
             size_mb = path.stat().st_size / 1e6
-            raw = best(lambda p=path: read_bytes(p))
-            floor = best(lambda p=path: read_and_decompress(p)) if name == "mcap-zstd" else raw
-            n, points = decode_all(path)  # also warms caches
-            dec = best(lambda p=path: decode_all(p))
+            n, points = decode_all(path)  # warms caches and the type store
             assert n == args.scans
+            # Interleaved runs, best of each: the machine is shared, so load hits all alike.
+            raws, floors, decs = [], [], []
+            for _ in range(5):
+                raws.append(best(lambda p=path: read_bytes(p), 1))
+                floors.append(
+                    best(lambda p=path: read_and_decompress(p), 1) if name == "mcap-zstd" else raws[-1]
+                )
+                decs.append(best(lambda p=path: decode_all(p), 1))
+            raw, floor, dec = min(raws), min(floors), min(decs)
             print(
                 f"{name:<10} {size_mb:8.1f} {raw:7.3f} {floor:9.3f} {dec:8.3f} {n / dec:8.1f} "
                 f"{payload_mb / dec:7.0f} {dec / floor:6.2f}"

@@ -136,3 +136,26 @@ def test_decoded_arrays_are_writable_copies():
     out.labels[0] = 9
     again = decode_pointcloud2(msg)
     assert again.xyz[0, 0] == cols["x"][0] and again.labels[0] == 0
+
+
+@pytest.mark.parametrize("bigendian", [False, True])
+def test_nan_rows_across_block_boundaries(bigendian):
+    from sgpr_logs.reader.pointcloud2 import BLOCK
+
+    n = 3 * BLOCK + 17
+    cols = _xyz(n) | {"label": np.arange(n, dtype=np.uint32)}
+    bad = [0, BLOCK - 1, BLOCK, 2 * BLOCK + 5, n - 1]
+    for k, i in enumerate(bad):
+        cols["xyz"[k % 3]][i] = np.nan if k % 2 else np.inf
+    # The last block has one bad row; the third has a run of bad rows at its start.
+    cols["y"][BLOCK * 2 : BLOCK * 2 + 3] = np.nan
+    msg = cloud_msg(
+        1, "f", cols, offsets={"x": 0, "y": 4, "z": 8, "label": 24}, point_step=32, bigendian=bigendian
+    )
+    out = decode_pointcloud2(msg)
+    keep = np.ones(n, bool)
+    keep[bad] = False
+    keep[BLOCK * 2 : BLOCK * 2 + 3] = False
+    np.testing.assert_array_equal(out.labels, np.flatnonzero(keep))
+    np.testing.assert_array_equal(out.xyz, np.stack([cols["x"], cols["y"], cols["z"]], 1)[keep])
+    assert out.dropped == n - keep.sum() and out.xyz.dtype == np.float32 and out.xyz.dtype.isnative
