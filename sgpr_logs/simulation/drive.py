@@ -18,13 +18,14 @@ from sgpr_logs.simulation.scene import Boxes
 from sgpr_logs.simulation.town import Town, _Builder
 
 ROUTE_PARTS = ("loop-ccw", "loop-cw", "excursion", "detour")
-# Loop, excursion, loop the other way, ..., repeated until the drive is long enough.
+# Loop, long excursion, the loop the other way round twice (a reverse and a same-direction
+# revisit within 2 km), excursion, ..., repeated until the drive is long enough.
 DEFAULT_ROUTE = (
     "loop-ccw",
     "excursion",
     "loop-cw",
+    "loop-cw",
     "excursion",
-    "loop-ccw",
     "loop-ccw",
     "excursion",
     "loop-cw",
@@ -40,12 +41,12 @@ class DriveConfig:
     speed_mps: float = 9.0
     lane_offset_m: float = 1.2  # right of the street centre line
     loop_blocks: tuple[int, int] = (1, 1)  # size of the revisited loop in blocks
-    excursion_edges: tuple[int, int] = (5, 10)  # street segments per excursion before heading back
+    excursion_edges: tuple[int, int] = (3, 7)  # street segments per excursion before heading back
     turn_radius_m: float = 7.0
     lateral_accel: float = 2.0  # m/s^2, caps the speed in turns
-    odom_yaw_bias: float = 5e-5  # rad per metre (std over drives): the main drift term
-    odom_yaw_walk: float = 2e-4  # rad per sqrt(metre)
-    odom_scale_error: float = 0.003  # std of the wheel-odometry scale error
+    odom_yaw_bias: float = 1e-4  # rad per metre (typical size; sign and +-25 % vary): the main drift
+    odom_yaw_walk: float = 4e-4  # rad per sqrt(metre)
+    odom_scale_error: float = 0.004  # std of the wheel-odometry scale error
     pose_rate_hz: float = 10.0
     oncoming_per_km: float = 8.0
     leading_share: float = 0.25  # share of the drive with a vehicle ahead in the lane
@@ -276,7 +277,7 @@ def odometry(
     """Dead-reckoned planar pose (odom frame starts at the first pose): a per-drive scale error
     and yaw bias plus a yaw random walk, so the error grows like real wheel/IMU odometry."""
     scale = 1.0 + rng.normal(0.0, cfg.odom_scale_error)
-    bias = rng.normal(0.0, cfg.odom_yaw_bias)
+    bias = cfg.odom_yaw_bias * rng.uniform(0.75, 1.25) * rng.choice([-1.0, 1.0])
     c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
     d = np.diff(xy, axis=0)
     fwd = c * d[:, 0] + s * d[:, 1]  # body-frame increments

@@ -48,6 +48,12 @@ class _Messages:
 
         self.ros1 = ros_version == 1
         self.ts = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
+        if "tf2_msgs/msg/TFMessage" not in self.ts.types:  # rosbags' noetic store lacks it
+            from rosbags.typesys import get_types_from_msg
+
+            self.ts.register(
+                get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+            )
         self.T = self.ts.types
         self.seq: dict[str, int] = {}
 

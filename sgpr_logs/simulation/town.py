@@ -378,7 +378,7 @@ def _commercial_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: floa
     driveways = []
     st = side.street
     setback = rng.uniform(0.5, 3.0)
-    ground = sc.OTHER_GROUND if rng.random() < 0.15 else sc.SIDEWALK
+    ground = sc.OTHER_GROUND if rng.random() < 0.3 else sc.SIDEWALK
     side.rect(p, 0, side.length, 0, setback, ground, 0.12)
     u = rng.uniform(0.0, 4.0)
     while u < side.length - 8.0:
@@ -436,7 +436,7 @@ def _park_block(b: _Builder, p: _Painter, rng, x0, y0, x1, y1, sides: list[_Side
     """Trees (trunks and canopies), bushes, a perimeter fence with openings, paths."""
     p.rect(x0, y0, x1, y1, sc.TERRAIN, 0.12)
     cx = (x0 + x1) / 2
-    p.rect(cx - 1.2, y0, cx + 1.2, y1, sc.SIDEWALK, 0.12)
+    p.rect(cx - 1.2, y0, cx + 1.2, y1, sc.OTHER_GROUND if rng.random() < 0.5 else sc.SIDEWALK, 0.12)
     n = int((x1 - x0) * (y1 - y0) / rng.uniform(70.0, 140.0))
     pts = np.column_stack([rng.uniform(x0 + 3, x1 - 3, n), rng.uniform(y0 + 3, y1 - 3, n)])
     keep: list[np.ndarray] = []
