@@ -153,15 +153,15 @@ class McapContainer:
             McapDamageError,
             MessageRecord,
             SchemaRecord,
-            scan_records,
         )
+        from sgpr_logs.reader.read_ahead import read_ahead
 
         schemas: dict[int, SchemaRecord] = {}
         channels: dict[int, tuple[ChannelRecord, str, str]] = {}
         seen_data_end = False
-        with f.open("rb") as fh:
-            try:
-                for rec in scan_records(fh, verify_crc=self.verify_crc):
+        try:
+            for batch in read_ahead(lambda: self._batches(f)):
+                for rec in batch:
                     if isinstance(rec, MessageRecord):
                         entry = channels.get(rec.channel_id)
                         if entry is None:
@@ -181,8 +181,14 @@ class McapContainer:
                             self._register(schema, msgtype, encoding)
                     elif isinstance(rec, DataEndRecord):
                         seen_data_end = True
-            except McapDamageError as exc:
-                self._warn_damage(f, exc.offset, f.stat().st_size, exc.why, seen_data_end)
+        except McapDamageError as exc:
+            self._warn_damage(f, exc.offset, f.stat().st_size, exc.why, seen_data_end)
+
+    def _batches(self, f: Path) -> Iterator[list]:
+        from sgpr_logs.reader.mcap_records import scan_batches
+
+        with f.open("rb") as fh:
+            yield from scan_batches(fh, verify_crc=self.verify_crc)
 
     def _warn_damage(self, f: Path, pos: int, size: int, what: str, complete: bool) -> None:
         if f in self._warned:

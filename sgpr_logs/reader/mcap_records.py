@@ -153,6 +153,12 @@ def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
 
 def scan_records(fh: BinaryIO, verify_crc: bool = False) -> Iterator:
     """Schema, Channel, Message and DataEnd records in file order; McapDamageError where parsing stops."""
+    for batch in scan_batches(fh, verify_crc):
+        yield from batch
+
+
+def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
+    """The records of one top-level record (a chunk's, or a single one) per item, file order."""
     size = os.fstat(fh.fileno()).st_size
     if fh.read(len(MAGIC)) != MAGIC:
         raise McapDamageError(0, "no MCAP magic at the start")
@@ -183,7 +189,7 @@ def scan_records(fh: BinaryIO, verify_crc: bool = False) -> Iterator:
             except Exception as exc:  # zstd / lz4 errors have their own classes
                 raise McapDamageError(good, f"{type(exc).__name__}: {exc}") from None
             good += _OP_LEN.size + length
-            yield from batch
+            yield batch
         elif op == OP_FOOTER:
             return
         else:
@@ -192,4 +198,4 @@ def scan_records(fh: BinaryIO, verify_crc: bool = False) -> Iterator:
             fh.seek(length, 1)
             good += _OP_LEN.size + length
             if op == OP_DATA_END:
-                yield DataEndRecord()
+                yield [DataEndRecord()]
