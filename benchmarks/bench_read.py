@@ -14,6 +14,7 @@ and a ROS 1 bag, then for each prints:
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -204,6 +205,8 @@ def main() -> None:
                 f"{name:<10} {size_mb:8.1f} {raw:7.3f} {floor:9.3f} {dec:8.3f} {n / dec:8.1f} "
                 f"{payload_mb / dec:7.0f} {dec / floor:6.2f}"
             )
+        load = os.getloadavg()[0]
+        print(f"{os.cpu_count()} CPUs, load average {load:.1f} during the run (timings are wall clock)")
         print(
             f"MB/s is point payload ({payload_mb:.0f} MB) per decode second; "
             f"{points / args.scans:.0f} finite points a scan; ratio target < 1.5"
