@@ -339,7 +339,7 @@ class Traffic:
     @staticmethod
     def _mover(b: _Builder, rng, s0, speed, side, t_on, t_off, lead) -> _Mover:
         start = len(b.boxes)
-        kind = str(rng.choice(["car", "truck", "other"], p=[0.88, 0.08, 0.04]))
+        kind = str(rng.choice(["car", "truck", "other"], p=[0.91, 0.05, 0.04]))
         b.vehicle(rng, 0.0, 0.0, 0.0, kind, moving=True)
         rows = np.array(b.boxes[start:], dtype=np.float64)
         tpl = Boxes(rows[:, 0:3], rows[:, 3:6], rows[:, 6], rows[:, 7].astype(np.uint32), rows[:, 8:10])

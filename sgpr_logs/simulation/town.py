@@ -299,7 +299,7 @@ def _furnish_street_side(
     # Parked vehicles along the curb, in the parking lane or on the road edge.
     u = rng.uniform(4.0, 9.0)
     while u < L - 6.0:
-        kind = rng.choice(["car", "truck", "other"], p=[0.973, 0.015, 0.012])
+        kind = rng.choice(["car", "truck", "other"], p=[0.978, 0.01, 0.012])
         length = {"car": 4.6, "truck": 8.5, "other": 5.8}[kind]
         centre = u + length / 2
         clear = not any(
