@@ -110,6 +110,20 @@ def top_k_block(rows: np.ndarray, cols: np.ndarray, scores: np.ndarray, mask: np
     )
 
 
+def merge_top_k(parts: Iterable[Matches], k: int) -> Matches:
+    """The k best per query of several partial top-k lists (column chunks of one row block)."""
+    m = Matches.concat(parts)
+    if len(m.query) == 0:
+        return m
+    order = np.lexsort((m.match, -m.score.astype(np.float64), m.query))
+    q, mt, sc = m.query[order], m.match[order], m.score[order]
+    start = np.r_[0, np.flatnonzero(np.diff(q)) + 1]
+    first = np.repeat(start, np.diff(np.r_[start, len(q)]))
+    rank = np.arange(len(q)) - first
+    keep = rank < k
+    return Matches(q[keep], mt[keep], sc[keep], rank[keep])
+
+
 def combine_orders(forward: np.ndarray, reverse: np.ndarray | None, order: str) -> np.ndarray:
     """One score per pair from S[q, d] and S[d, q] (given already transposed to the query rows)."""
     if order == "forward" or reverse is None:

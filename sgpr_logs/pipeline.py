@@ -32,6 +32,7 @@ from sgpr_logs.detector import (
     decide,
     eligible_mask,
     iter_blocks,
+    merge_top_k,
     select_candidates,
     top_k_block,
     travelled_distance,
@@ -404,21 +405,25 @@ def _role(the_log, name: str) -> str | None:
         return None
 
 
+COL_BLOCK = 8192  # database columns per scored block: memory per block stays fixed as drives grow
+
+
 def score_blocks(
     model, embeddings: np.ndarray, stamps_ns: np.ndarray, min_gap_s: float, block: int, order: str | None
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(rows, cols, S) per block of queries against the earlier keyframes at least `min_gap_s` older."""
+    """(rows, cols, S) per block of queries against the earlier keyframes at least `min_gap_s` older,
+    in column chunks of COL_BLOCK (rows ascending, then columns)."""
     n = len(embeddings)
     stamps = np.asarray(stamps_ns, dtype=np.int64)
+    kwargs = {} if order is None else {"order": order}
     for q0, q1 in iter_blocks(n, block):
         c1 = int(np.searchsorted(stamps, stamps[q1 - 1] - int(min_gap_s * 1e9), side="right"))
         c1 = min(c1, q1)
-        rows, cols = np.arange(q0, q1), np.arange(c1)
-        if c1 == 0:
-            continue
-        kwargs = {} if order is None else {"order": order}
-        S = np.asarray(model.score_matrix(embeddings[q0:q1], embeddings[:c1], **kwargs), dtype=np.float32)
-        yield rows, cols, S
+        rows = np.arange(q0, q1)
+        for c0 in range(0, c1, COL_BLOCK):
+            c_end = min(c1, c0 + COL_BLOCK)
+            S = model.score_matrix(embeddings[q0:q1], embeddings[c0:c_end], **kwargs)
+            yield rows, np.arange(c0, c_end), np.asarray(S, dtype=np.float32)
 
 
 def _search(
@@ -433,14 +438,23 @@ def _search(
     """Top-k per query over all blocks; feeds the pair-protocol accumulator on the way."""
     progress = progress or NoProgress()
     gap = cfg.time_window_s if pairs is None else min(cfg.time_window_s, cfg.pair_time_gap_s)
-    parts = []
+    parts: list[Matches] = []
+    row_parts: list[Matches] = []
+    current = -1
     progress.start("score", len(E))
     for rows, cols, S in score_blocks(model, E, stamps, gap, cfg.block_size, cfg.score_order):
+        if rows[0] != current and row_parts:
+            parts.append(merge_top_k(row_parts, cfg.top_k))
+            row_parts = []
+        if rows[0] != current:
+            progress.advance("score", len(rows))
+            current = int(rows[0])
         mask = eligible_mask(rows, cols, stamps, travelled, cfg.time_window_s, cfg.distance_window_m)
-        parts.append(top_k_block(rows, cols, S, mask, cfg.top_k))
+        row_parts.append(top_k_block(rows, cols, S, mask, cfg.top_k))
         if pairs is not None:
             pairs.add_block(rows, cols, S)
-        progress.advance("score", len(rows))
+    if row_parts:
+        parts.append(merge_top_k(row_parts, cfg.top_k))
     progress.finish("score")
     return Matches.concat(parts)
 

@@ -130,3 +130,21 @@ def test_decide_statuses() -> None:
         geometry_ok=np.array([True, True, False, False]),
     )
     assert list(t.status) == [STATUS_ACCEPTED, STATUS_SUPPRESSED, STATUS_BELOW_THRESHOLD, STATUS_GEOMETRY]
+
+
+def test_top_k_over_column_chunks_equals_top_k_over_the_whole_row() -> None:
+    from sgpr_logs.detector import merge_top_k
+
+    rng = np.random.default_rng(4)
+    S = rng.random((6, 50)).astype(np.float32)
+    S[2, [3, 40]] = 0.999  # a tie across chunks: the lower index first
+    rows, cols = np.arange(50, 56), np.arange(50)
+    mask = rng.random(S.shape) > 0.2
+    whole = top_k_block(rows, cols, S, mask, 4)
+    parts = [
+        top_k_block(rows, cols[c : c + 16], S[:, c : c + 16], mask[:, c : c + 16], 4)
+        for c in range(0, 50, 16)
+    ]
+    merged = merge_top_k(parts, 4)
+    for f in ("query", "match", "score", "rank"):
+        assert np.array_equal(getattr(whole, f), getattr(merged, f)), f

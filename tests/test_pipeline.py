@@ -331,3 +331,16 @@ def test_a_log_too_short_for_any_loop_still_writes_valid_outputs(log_path: Path)
     with open(out / "loops.mcap", "rb") as f:
         assert sum(1 for _ in make_reader(f).iter_messages()) == 1 + 3 + 1  # poses, 3 scenes, evaluation
     assert res.evaluation["retrieval"]["revisit_queries"] == 0
+
+
+def test_column_chunking_does_not_change_the_results(
+    log_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sgpr_logs.pipeline as pipeline
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, top_k=2, block_size=64)
+    monkeypatch.setattr(pipeline, "COL_BLOCK", 37)
+    run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, top_k=2, block_size=64)
+    for name in ("loop_candidates.csv", "evaluation/summary.json", "evaluation/pr_curve.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
