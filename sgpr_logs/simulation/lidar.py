@@ -79,22 +79,47 @@ class ScanPoints:
 
 
 def _spans(
-    center_l: np.ndarray, radius: np.ndarray, elev: np.ndarray, ncol: int
+    o: np.ndarray,
+    R: np.ndarray,
+    cxy: np.ndarray,
+    rxy: np.ndarray,
+    z0: np.ndarray,
+    z1: np.ndarray,
+    elev: np.ndarray,
+    ncol: int,
+    corners: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Range-image rectangles (row0, nrows, col0, ncols) that cover each bounding sphere."""
-    d = np.linalg.norm(center_l, axis=1)
-    inside = d <= radius * 1.02 + 0.05
-    half = np.arcsin(np.clip(radius / np.maximum(d, 1e-6), 0.0, 1.0))
-    az = np.arctan2(center_l[:, 1], center_l[:, 0])
-    el = np.arcsin(np.clip(center_l[:, 2] / np.maximum(d, 1e-6), -1.0, 1.0))
+    """Range-image rectangles (row0, nrows, col0, ncols) covering each primitive: its footprint
+    (a circle of radius `rxy`, or box `corners` (P, 4, 2)) between heights z0 and z1 (map frame).
+
+    Azimuths come from the footprint, elevations from the height range at the nearest and
+    farthest footprint distance; both are padded by the sensor's tilt from vertical."""
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    tilt = float(np.arccos(np.clip(R[2, 2], -1.0, 1.0))) + 1e-3
     step = 2 * np.pi / ncol
-    c0 = np.floor((az - half + np.pi) / step).astype(np.int64)
-    c1 = np.floor((az + half + np.pi) / step).astype(np.int64)
+    dx, dy = cxy[:, 0] - o[0], cxy[:, 1] - o[1]
+    d = np.hypot(dx, dy)
+    az_c = np.arctan2(dy, dx)
+    if corners is None:
+        half = np.arcsin(np.clip(rxy / np.maximum(d, 1e-6), 0.0, 1.0))
+        lo, hi = -half, half
+    else:
+        ang = np.arctan2(corners[..., 1] - o[1], corners[..., 0] - o[0]) - az_c[:, None]
+        ang = (ang + np.pi) % (2 * np.pi) - np.pi
+        lo, hi = ang.min(axis=1), ang.max(axis=1)
+    inside = d <= rxy + 0.3
+    pad = tilt + step
+    c0 = np.floor((az_c + lo - yaw - pad + np.pi) / step).astype(np.int64)
+    c1 = np.floor((az_c + hi - yaw + pad + np.pi) / step).astype(np.int64)
     nc = np.minimum(c1 - c0 + 1, ncol)
-    r0 = np.searchsorted(elev, el - half, side="left")
-    r1 = np.searchsorted(elev, el + half, side="right")
+    dmin = np.maximum(d - rxy, 0.05)
+    dmax = d + rxy
+    h0, h1 = z0 - o[2], z1 - o[2]
+    el_hi = np.arctan2(h1, np.where(h1 > 0, dmin, dmax)) + tilt
+    el_lo = np.arctan2(h0, np.where(h0 < 0, dmin, dmax)) - tilt
+    r0 = np.searchsorted(elev, el_lo, side="left")
+    r1 = np.searchsorted(elev, el_hi, side="right")
     c0[inside], nc[inside] = 0, ncol
-    r0[inside], r1[inside] = 0, elev.shape[0]
     return r0, r1 - r0, c0, nc
 
 
@@ -174,6 +199,7 @@ class Lidar:
             ],
             axis=1,
         )
+        self.row_major = np.arange(cfg.columns * cfg.beams).reshape(cfg.columns, cfg.beams).T.ravel()
         back = np.abs(np.angle(np.exp(1j * (az - np.pi))))
         self.col_ok = back > np.deg2rad(cfg.occlusion_deg) / 2
 
@@ -195,6 +221,8 @@ class Lidar:
         best_t = np.full(nray, np.inf)
         best_label = np.zeros(nray, np.uint32)
         best_cos = np.ones(nray)
+        foliage = rng.random(nray)
+        foliage_cos = rng.random(nray)
 
         def consider(ray, t, label, cosi) -> None:
             np.minimum.at(best_t, ray, t)
@@ -212,7 +240,27 @@ class Lidar:
         )
         bx = boxes.select(near)
         if len(bx):
-            spans = _spans((bx.center - o) @ R, bx.radius, self.elev, cfg.columns)
+            cy_, sy_ = np.cos(bx.yaw), np.sin(bx.yaw)
+            ex = np.array([1.0, 1.0, -1.0, -1.0])[None, :] * bx.half[:, :1]
+            ey = np.array([1.0, -1.0, 1.0, -1.0])[None, :] * bx.half[:, 1:2]
+            corners = np.stack(
+                [
+                    bx.center[:, :1] + cy_[:, None] * ex - sy_[:, None] * ey,
+                    bx.center[:, 1:2] + sy_[:, None] * ex + cy_[:, None] * ey,
+                ],
+                axis=-1,
+            )
+            spans = _spans(
+                o,
+                R,
+                bx.center[:, :2],
+                np.hypot(bx.half[:, 0], bx.half[:, 1]),
+                bx.center[:, 2] - bx.half[:, 2],
+                bx.center[:, 2] + bx.half[:, 2],
+                self.elev,
+                cfg.columns,
+                corners,
+            )
             prim, ray = _pairs(*spans, cfg.columns, cfg.beams, self.col_ok)
             hit, t, cosi = _hit_boxes(bx, o, dirs_map, prim, ray)
             consider(ray[hit], t[hit], bx.label[prim[hit]], cosi[hit])
@@ -223,9 +271,7 @@ class Lidar:
             idx = np.flatnonzero(near)
             if idx.size:
                 xy, z, r = cy.xy[idx], cy.z[idx], cy.r[idx]
-                half_h = (z[:, 1] - z[:, 0]) / 2
-                centre = np.column_stack([xy, (z[:, 0] + z[:, 1]) / 2])
-                spans = _spans((centre - o) @ R, np.hypot(r, half_h), self.elev, cfg.columns)
+                spans = _spans(o, R, xy, r, z[:, 0], z[:, 1], self.elev, cfg.columns)
                 prim, ray = _pairs(*spans, cfg.columns, cfg.beams, self.col_ok)
                 d = dirs_map[ray]
                 oc = np.column_stack([o[0] - xy[prim, 0], o[1] - xy[prim, 1]])
@@ -242,13 +288,17 @@ class Lidar:
             idx = np.flatnonzero(near)
             if idx.size:
                 c, rad = el.center[idx], el.radii[idx]
-                spans = _spans((c - o) @ R, rmax[idx], self.elev, cfg.columns)
+                rxy = rad[:, :2].max(axis=1)
+                spans = _spans(
+                    o, R, c[:, :2], rxy, c[:, 2] - rad[:, 2], c[:, 2] + rad[:, 2], self.elev, cfg.columns
+                )
                 prim, ray = _pairs(*spans, cfg.columns, cfg.beams, self.col_ok)
                 inv_r = 1.0 / rad[prim]
                 ok, t = _hit_quadric((o[None, :] - c[prim]) * inv_r, dirs_map[ray] * inv_r)
-                # foliage is porous: some rays pass through the outer shell
-                ok &= rng.random(ok.shape[0]) > 0.15
-                cosi = rng.uniform(0.3, 1.0, int(ok.sum()))
+                # foliage is porous: some rays pass through a canopy (per ray and canopy, drawn
+                # per ray so the draw does not depend on how many pairs the culling kept)
+                ok &= (foliage[ray] + 0.618034 * idx[prim]) % 1.0 > 0.15
+                cosi = 0.3 + 0.7 * foliage_cos[ray[ok]]
                 consider(ray[ok], t[ok], el.label[idx[prim[ok]]], cosi)
 
         # Ground plane z = 0 with a class raster; raised cells only shift the point up.
@@ -259,9 +309,8 @@ class Lidar:
         best_t = np.where(ground, tg, best_t)
         valid = self.col_ok[np.arange(nray) // cfg.beams] & (best_t <= reach) & (best_t >= cfg.min_range_m)
         valid &= rng.random(nray) >= cfg.dropout
-        rays = np.flatnonzero(valid)
         # ring by ring (row-major), as organised clouds are laid out; compresses better too
-        rays = rays[np.lexsort((rays // cfg.beams, rays % cfg.beams))]
+        rays = self.row_major[valid[self.row_major]]
         t = best_t[rays]
         d_map = dirs_map[rays]
         p_map = o[None, :] + t[:, None] * d_map
