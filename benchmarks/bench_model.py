@@ -1,10 +1,13 @@
 """SG-PR throughput: cached embeddings + blocked all-pairs scoring vs the authors' per-pair network.
 
     python benchmarks/bench_model.py [--keyframes 5000] [--sample-batches 8] [--weights PATH]
+    python benchmarks/bench_model.py --eval LOG... [--compare PATH] [--cache-dir DIR]
 
 Prints graphs embedded per second, the time to score all pairs of N keyframes, and the same work
 done as the authors' evaluation does it (the whole network for each pair, batches of 128 pairs),
-measured on a sample of batches and extrapolated to N x N pairs.
+measured on a sample of batches and extrapolated to N x N pairs. With `--eval`, prints per-query
+and pair-protocol F1-max on ground-truthed logs instead, for the chosen weights and `--compare`
+weights (e.g. the authors' model.pth, scored in their raw coordinates).
 """
 
 from __future__ import annotations
@@ -29,6 +32,30 @@ def random_graphs(n: int, seed: int = 0) -> list[CachedGraph]:
     return out
 
 
+def evaluate_logs(args: argparse.Namespace) -> None:
+    from sgpr_logs.model.keyframe_sets import load_or_build
+    from sgpr_logs.model.validation import evaluate_scores
+
+    models = {"weights": SGPRModel.load(args.weights)}
+    if args.compare:
+        models["compare"] = SGPRModel.load(args.compare)
+    for name, m in models.items():
+        print(f"{name}: {m.source} ({m.kind}, coordinates {m.coordinates}, order {m.pair_order})")
+    print(
+        f"{'log':<24} {'keyframes':>9} {'revisits':>8} {'model':<8} "
+        f"{'per-query F1':>12} {'top-1':>6} {'pair F1':>8}"
+    )
+    for path in args.eval:
+        ks = load_or_build(path, args.cache_dir, args.keyframe_distance)
+        for name, m in models.items():
+            e = m.embed_graphs(ks.graphs)
+            r = evaluate_scores(m.score_matrix(e, e), ks)
+            print(
+                f"{ks.name:<24} {len(ks):>9} {int(r['revisits']):>8} {name:<8} "
+                f"{r['per_query_f1_max']:>12.3f} {r['top1_recall']:>6.3f} {r['pair_f1_max']:>8.3f}"
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--keyframes", type=int, default=5000)
@@ -36,7 +63,14 @@ def main() -> None:
     parser.add_argument("--sample-batches", type=int, default=8)
     parser.add_argument("--block", type=int, default=1024)
     parser.add_argument("--weights", default=None, help="default: the shipped model")
+    parser.add_argument("--eval", nargs="+", default=None, help="logs to evaluate instead of timing")
+    parser.add_argument("--compare", default=None, help="second weights for --eval")
+    parser.add_argument("--cache-dir", default=None, help="graph cache for --eval")
+    parser.add_argument("--keyframe-distance", type=float, default=1.0)
     args = parser.parse_args()
+    if args.eval:
+        evaluate_logs(args)
+        return
     model = SGPRModel.load(args.weights)
     n = args.keyframes
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, weights {model.source}")
