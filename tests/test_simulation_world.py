@@ -185,3 +185,23 @@ def test_invalid_configs_raise_config_errors():
         build_world(SimConfig(drive=DriveConfig(route=("loop-ccw", "fly"))))
     with pytest.raises(ConfigError):
         build_world(SimConfig(drive=DriveConfig(speed_mps=0.0)))
+
+
+def test_culling_is_exact(monkeypatch):
+    """Casting with the footprint culling gives exactly what testing every ray against every
+    primitive gives."""
+    import sgpr_logs.simulation.lidar as lidar_mod
+
+    world = build_world(SimConfig(seed=9, lidar=LidarConfig(beams=16, columns=256)))
+    idx = np.array([0, len(world.drive.scan_index) // 2])
+    culled = [p for _, p in sweeps(world, idx)]
+
+    def everything(o, R, cxy, rxy, z0, z1, elev, ncol, corners=None):
+        n = len(cxy)
+        return np.zeros(n, np.int64), np.full(n, len(elev)), np.zeros(n, np.int64), np.full(n, ncol)
+
+    monkeypatch.setattr(lidar_mod, "_spans", everything)
+    brute = [p for _, p in sweeps(world, idx)]
+    for a, b in zip(culled, brute, strict=True):
+        np.testing.assert_array_equal(a.xyz, b.xyz)
+        np.testing.assert_array_equal(a.labels, b.labels)
