@@ -123,6 +123,15 @@ def _spans(
     return r0, r1 - r0, c0, nc
 
 
+def _times(v: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """v @ M for (N, 3) rows and a 3x3 matrix, written out: numpy's matmul hands this shape to
+    BLAS, which is many times slower here (thread start-up) than three fused multiply-adds."""
+    out = np.empty_like(v)
+    for j in range(3):
+        out[:, j] = v[:, 0] * M[0, j] + v[:, 1] * M[1, j] + v[:, 2] * M[2, j]
+    return out
+
+
 def _pairs(r0, nr, c0, nc, ncol: int, nbeam: int, col_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All (primitive, ray) pairs of the rectangles; ray index = column * beams + row."""
     n = nr * nc
@@ -216,7 +225,7 @@ class Lidar:
         R = T_map_lidar[:3, :3]
         o = T_map_lidar[:3, 3]
         nray = self.dirs.shape[0]
-        dirs_map = self.dirs @ R.T
+        dirs_map = _times(self.dirs, R.T)
         reach = cfg.max_range_m
         best_t = np.full(nray, np.inf)
         best_label = np.zeros(nray, np.uint32)
@@ -323,7 +332,7 @@ class Lidar:
         cosi[g] = np.abs(d_map[g, 2])
         # range noise along the ray
         p_map += d_map * rng.normal(0.0, cfg.range_noise_m, rays.shape[0])[:, None]
-        xyz = (p_map - o) @ R
+        xyz = _times(p_map - o, R)
         if cfg.quantize_m > 0:
             xyz = np.round(xyz / cfg.quantize_m) * cfg.quantize_m
         refl = _REFL_LUT[labels & 0xFFFF]
