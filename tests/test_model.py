@@ -259,3 +259,27 @@ def test_fast_inference_equals_the_edge_form(reference: tuple[SGPRModel, dict[in
     finally:
         model.net.fast_inference = True
     np.testing.assert_allclose(fast, exact, rtol=1e-5, atol=1e-4)
+
+
+def test_per_node_training_layers_equal_the_edge_form() -> None:
+    """Training mode: same outputs, gradients and BatchNorm running statistics as the edge form
+    (continuous features, so no kNN or max ties decide differently)."""
+    import copy
+
+    torch.manual_seed(0)
+    fast = SGPRNet().train()
+    edge = copy.deepcopy(fast)
+    edge.fast_inference = False
+    xyz = torch.randn(6, 100, 3) * 10
+    feats = torch.rand(6, 100, 12)
+    a, b = fast.embed(xyz, feats), edge.embed(xyz, feats)
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-3)
+    a.square().sum().backward()
+    b.square().sum().backward()
+    for (name, p), (_, q) in zip(fast.named_parameters(), edge.named_parameters(), strict=True):
+        if q.grad is not None:
+            torch.testing.assert_close(
+                p.grad, q.grad, rtol=1e-3, atol=1e-3 * float(q.grad.abs().max()), msg=name
+            )
+    for (name, p), (_, q) in zip(fast.named_buffers(), edge.named_buffers(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-4, msg=name)

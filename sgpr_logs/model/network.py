@@ -85,6 +85,37 @@ def edge_conv_eval(layer: nn.Sequential, x: torch.Tensor, k: int) -> torch.Tenso
     return act(y).transpose(1, 2)
 
 
+def edge_conv_train(layer: nn.Sequential, x: torch.Tensor, k: int) -> torch.Tensor:
+    """An EdgeConv layer in training mode, per node as `edge_conv_eval`, with the same BatchNorm.
+
+    Batch statistics are those of the edge form (over all B x N x k edges, biased variance for
+    normalising, unbiased for the running estimate); only the 1x1 convolution moves from edges to
+    nodes and the max over neighbours moves before the (monotone) normalisation.
+    """
+    conv, bn, act = layer[0], layer[1], layer[2]
+    c_in = x.shape[1]
+    w = conv.weight[:, :, 0, 0]
+    w1, w2 = w[:, :c_in], w[:, c_in:]
+    neighbour = torch.matmul(w1, x)  # (B, C_out, N)
+    centre = torch.matmul(w2 - w1, x).transpose(1, 2)  # (B, N, C_out)
+    gathered = gather_neighbours(neighbour, knn(x, k))  # (B, N, k, C_out)
+    edges = gathered + centre.unsqueeze(2)
+    n = edges.numel() // edges.shape[-1]
+    mean = edges.mean(dim=(0, 1, 2))
+    var = edges.var(dim=(0, 1, 2), unbiased=False)
+    if bn.track_running_stats and bn.running_mean is not None and bn.running_var is not None:
+        with torch.no_grad():
+            momentum = 0.1 if bn.momentum is None else bn.momentum
+            bn.running_mean.mul_(1 - momentum).add_(mean.detach() * momentum)
+            bn.running_var.mul_(1 - momentum).add_(var.detach() * (momentum * n / max(n - 1, 1)))
+            if bn.num_batches_tracked is not None:
+                bn.num_batches_tracked.add_(1)
+    scale = bn.weight / torch.sqrt(var + bn.eps)
+    picked = torch.where(scale >= 0, gathered.max(dim=2)[0], gathered.min(dim=2)[0])
+    y = (picked + centre - mean) * scale + bn.bias
+    return act(y).transpose(1, 2)
+
+
 def _edge_conv(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, kernel_size=1, bias=False),
@@ -133,7 +164,7 @@ class SGPRNet(nn.Module):
     def __init__(self, config: NetworkConfig | None = None) -> None:
         super().__init__()
         self.config = config or NetworkConfig()
-        # Eval mode uses the per-node form of EdgeConv (`edge_conv_eval`); False: the edge form.
+        # The per-node form of EdgeConv (`edge_conv_eval`, `edge_conv_train`); False: the edge form.
         self.fast_inference = True
         c = self.config
         self.attention = AttentionModule(c.filters_3)
@@ -154,8 +185,10 @@ class SGPRNet(nn.Module):
 
     def _branch(self, x: torch.Tensor, layers: tuple[nn.Sequential, ...]) -> torch.Tensor:
         for layer in layers:
-            if self.training or not self.fast_inference:
+            if not self.fast_inference:
                 x = layer(graph_feature(x, self.config.k)).max(dim=-1)[0]
+            elif self.training:
+                x = edge_conv_train(layer, x, self.config.k)
             else:
                 x = edge_conv_eval(layer, x, self.config.k)
         return x
