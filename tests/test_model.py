@@ -283,3 +283,16 @@ def test_per_node_training_layers_equal_the_edge_form() -> None:
             )
     for (name, p), (_, q) in zip(fast.named_buffers(), edge.named_buffers(), strict=True):
         torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-4, msg=name)
+
+
+def test_detection_order_is_the_mean_of_both_orders(reference: tuple[SGPRModel, dict[int, Graph]]) -> None:
+    """The score is not symmetric; detection (`order=None`) uses the mean of score(q, d) and score(d, q)."""
+    model, graphs = reference
+    assert model.pair_order == "mean"
+    e = model.embed_graphs([graphs[0], graphs[3], graphs[250]])
+    s = model.score_matrix(e[:1], e[1:])
+    expected = [(REFERENCE[(0, b)] + REFERENCE[(b, 0)]) / 2 for b in (3, 250)]
+    np.testing.assert_allclose(s[0], expected, atol=1e-4)
+    forward = model.score_matrix(e, e, order="forward")
+    np.testing.assert_allclose(model.score_matrix(e, e), (forward + forward.T) / 2, atol=1e-6)
+    assert abs(forward[0, 1] - forward[1, 0]) > 0.01  # the orders really differ on this pair
