@@ -46,6 +46,7 @@ def train(
     coordinates: Annotated[str, typer.Option(help="Node coordinates: gravity or raw.")] = "gravity",
     pair_order: Annotated[str, typer.Option(help="How the two score orders combine.")] = "mean",
     anchors: Annotated[int, typer.Option(help="Anchor keyframes per batch (3x graphs).")] = 32,
+    learning_rate: Annotated[float, typer.Option(help="Adam learning rate (cosine decay).")] = 1e-3,
     time_budget: Annotated[float, typer.Option(help="Stop after this many minutes (0: none).")] = 0.0,
     init_weights: Annotated[Path | None, typer.Option(help="Start from these weights.")] = None,
     cache_dir: Annotated[
@@ -67,6 +68,7 @@ def train(
         coordinates=coordinates,
         pair_order=pair_order,
         anchors_per_batch=anchors,
+        learning_rate=learning_rate,
         time_budget_s=time_budget * 60.0,
         init_weights=None if init_weights is None else str(init_weights),
     )
