@@ -183,11 +183,12 @@ def write_log(path: Path, fmt: str, messages: list[Msg], chunk_size: int = 1 << 
                 sid = w.register_schema(name, "ros1msg" if ros1 else "ros2msg", text.encode())
                 channels[topic] = w.register_channel(topic, "ros1" if ros1 else "cdr", sid)
             for m in messages:
-                data = (
-                    TS1.serialize_ros1(to_ros1(m.msg), m.msgtype)
-                    if ros1
-                    else TS2.serialize_cdr(m.msg, m.msgtype)
-                )
+                if isinstance(m.msg, bytes):  # raw (e.g. damaged) message data, written as given
+                    data = m.msg
+                elif ros1:
+                    data = TS1.serialize_ros1(to_ros1(m.msg), m.msgtype)
+                else:
+                    data = TS2.serialize_cdr(m.msg, m.msgtype)
                 w.add_message(channels[m.topic], m.log_time_ns, data, m.log_time_ns)
             w.finish()
         return path

@@ -228,3 +228,22 @@ def test_copy_of_a_ros2_folder_reads_the_same(tmp_path, sim):
     shutil.copytree(folder, copy)
     with open_log(copy) as a, open_log(folder) as b:
         assert [s.stamp_ns for s in a.scans()] == [s.stamp_ns for s in b.scans()]
+
+
+def test_one_undecodable_cloud_is_skipped_but_a_bad_first_cloud_is_an_error(tmp_path, caplog):
+    def clouds(bad: int) -> list[Msg]:
+        out = []
+        for i in range(5):
+            msg = xyz_label_cloud(T0 + i, "l", np.full((20, 3), i, np.float32))
+            data = TS2.serialize_cdr(msg, PC2)
+            out.append(Msg("/c", PC2, T0 + i, bytes(data[:40]) if i == bad else msg))
+        return out
+
+    path = write_log(tmp_path / "bad2.mcap", "mcap", clouds(bad=2))
+    with caplog.at_level(logging.WARNING), open_log(path) as log:
+        scans = list(log.scans())
+    assert [s.index for s in scans] == [0, 1, 3, 4]
+    assert any("message 2 skipped" in r.getMessage() for r in caplog.records)
+    path = write_log(tmp_path / "bad0.mcap", "mcap", clouds(bad=0))
+    with open_log(path) as log, pytest.raises(MessageDecodeError, match="/c"):
+        list(log.scans())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from reader_log_fixtures import PC2, Msg, cloud_msg, write_log, xyz_label_cloud
@@ -56,15 +58,47 @@ def test_label_count_mismatch_names_both_topics_and_stamp(tmp_path):
     )
 
 
-def test_missing_label_cloud_is_an_error(tmp_path):
+def test_missing_label_cloud_is_dropped_with_one_warning(tmp_path, caplog):
     msgs = []
-    for i in range(4):
+    for i in range(12):
         cloud, lab, _, _ = _pair(i)
-        msgs += [cloud] if i == 2 else [cloud, lab]
+        msgs += [cloud] if i in (2, 5, 11) else [cloud, lab]  # 11: the last cloud, at the end of the log
     path = write_log(tmp_path / "x.mcap", "mcap", msgs)
+    with caplog.at_level(logging.WARNING), open_log(path, ReadOptions(label_topic="/labels")) as log:
+        scans = list(log.scans())
+    assert [s.stamp_ns for s in scans] == [T0 + i * DT for i in range(12) if i not in (2, 5, 11)]
+    drops = [r.getMessage() for r in caplog.records if "dropped" in r.getMessage()]
+    assert len(drops) == 1
+    assert "3 of 12 clouds on /points" in drops[0] and "/labels" in drops[0]
+    assert f"first at stamp {T0 + 2 * DT} ns" in drops[0]
+
+
+def test_no_cloud_matching_any_label_cloud_is_an_error(tmp_path):
+    msgs = []
+    for i in range(3):
+        cloud, lab, _, _ = _pair(i)
+        lab.msg = cloud_msg(T0 + 7 + i, "lidar", {"label": np.arange(50, dtype=np.uint32)})
+        msgs += [cloud, lab]
+    path = write_log(tmp_path / "n.mcap", "mcap", msgs)
     with open_log(path, ReadOptions(label_topic="/labels")) as log, pytest.raises(LabelError) as err:
         list(log.scans())
-    assert f"at stamp {T0 + 2 * DT} ns: no label cloud" in str(err.value)
+    assert f"at stamp {T0} ns: no label cloud" in str(err.value) and "--label-topic" in str(err.value)
+
+
+def test_repeated_cloud_stamp_keeps_the_first_with_a_warning(tmp_path, caplog):
+    msgs = []
+    for i in range(3):
+        cloud, lab, _, _ = _pair(i)
+        msgs += [cloud, lab]
+    # A second cloud with the stamp of cloud 1 (before its label cloud arrives), other points.
+    late = xyz_label_cloud(T0 + DT, "lidar", np.full((50, 3), 9.0, np.float32))
+    msgs.append(Msg("/points", PC2, T0 + DT + 2_000_000, late))
+    path = write_log(tmp_path / "r.mcap", "mcap", msgs)
+    with caplog.at_level(logging.WARNING), open_log(path, ReadOptions(label_topic="/labels")) as log:
+        scans = list(log.scans())
+    assert [s.stamp_ns for s in scans] == [T0, T0 + DT, T0 + 2 * DT]
+    assert not (scans[1].xyz == 9.0).all()
+    assert any("more than one message with stamp" in r.getMessage() for r in caplog.records)
 
 
 def test_label_field_option_and_missing_named_field(tmp_path):

@@ -140,10 +140,25 @@ class Log:
             return
         require = roles.label_field != DEFAULT_LABEL_FIELD
         for index, raw in enumerate(self.container.messages([roles.cloud_topic])):
-            msg = self.container.decode(raw)
+            msg = self._decode_cloud(raw, index)
+            if msg is None:
+                continue
             scan = self._scan(raw, msg, index, require, None)
             if scan is not None:
                 yield scan
+
+    def _decode_cloud(self, raw: RawMessage, index: int):
+        """The decoded message, or None for an undecodable one after the first (a damaged log
+        yields everything readable); the first cloud failing is an error."""
+        try:
+            return self.container.decode(raw)
+        except MessageDecodeError as exc:
+            if index == 0:
+                raise MessageDecodeError(
+                    exc.message, path=self.path, topic=raw.topic, option=exc.option
+                ) from None
+            log.warning("%s: %s message %d skipped: %s", self.path, raw.topic, index, exc.message)
+            return None
 
     def _scan(self, raw: RawMessage, msg, index: int, require_label: bool, labels) -> Scan | None:
         try:
@@ -166,14 +181,21 @@ class Log:
         )
 
     def _scans_with_label_topic(self, roles: TopicRoles) -> Iterator[Scan]:
-        """Clouds paired with label clouds of the same header stamp, streamed with a small window."""
+        """Clouds paired with label clouds of the same header stamp, streamed with a small window.
+
+        A cloud whose label cloud does not come within the window (or by the end of the log) is
+        dropped and counted, with one warning; only a log where no cloud matched is an error.
+        A repeated stamp keeps the first message of that stamp."""
         cloud_topic, label_topic = roles.cloud_topic, roles.label_topic
         assert label_topic is not None
         # Arrival-ordered clouds, each waiting for labels; label clouds waiting for their cloud.
         clouds: OrderedDict[int, list] = OrderedDict()
         labels: OrderedDict[int, object] = OrderedDict()
-        index = 0
-        unmatched = 0
+        index = 0  # matched clouds
+        seen = 0  # cloud messages read
+        unmatched = 0  # label clouds that matched no cloud
+        dropped: list[int] = []  # stamps of clouds without a label cloud
+        repeated: dict[str, int] = {}
 
         def mismatch(stamp: int, why: str) -> LabelError:
             return LabelError(
@@ -190,25 +212,51 @@ class Log:
                 raise mismatch(header_stamp_ns(msg), f"{lab.shape[0]} labels for {point_count(msg)} points")
             entry[2] = lab
 
+        def repeat(topic: str, stamp: int) -> None:
+            if topic not in repeated:
+                log.warning(
+                    "%s: %s has more than one message with stamp %d ns; keeping the first",
+                    self.path,
+                    topic,
+                    stamp,
+                )
+            repeated[topic] = repeated.get(topic, 0) + 1
+
         for raw in self.container.messages([cloud_topic, label_topic]):
-            msg = self.container.decode(raw)
-            stamp = header_stamp_ns(msg)
             if raw.topic == cloud_topic:
+                msg = self._decode_cloud(raw, seen)
+                seen += 1
+                if msg is None:
+                    continue
+                stamp = header_stamp_ns(msg)
+                if stamp in clouds:
+                    repeat(cloud_topic, stamp)
+                    continue
                 entry = [raw, msg, None]
                 clouds[stamp] = entry
                 if stamp in labels:
                     attach(entry, labels.pop(stamp))
             else:
+                try:
+                    msg = self.container.decode(raw)
+                except MessageDecodeError as exc:
+                    log.warning("%s: %s label cloud skipped: %s", self.path, raw.topic, exc.message)
+                    continue
+                stamp = header_stamp_ns(msg)
                 if stamp in clouds and clouds[stamp][2] is None:
                     attach(clouds[stamp], msg)
+                elif stamp in labels:
+                    repeat(label_topic, stamp)
                 else:
                     labels[stamp] = msg
             while clouds:
                 first_stamp, first = next(iter(clouds.items()))
                 if first[2] is None:
-                    if len(clouds) > LABEL_WINDOW or len(labels) > LABEL_WINDOW:
-                        raise mismatch(first_stamp, "no label cloud with this stamp")
-                    break
+                    if len(clouds) <= LABEL_WINDOW and len(labels) <= LABEL_WINDOW:
+                        break
+                    clouds.popitem(last=False)
+                    dropped.append(first_stamp)
+                    continue
                 clouds.popitem(last=False)
                 scan = self._scan(first[0], first[1], index, False, first[2])
                 index += 1
@@ -217,9 +265,27 @@ class Log:
             while len(labels) > LABEL_WINDOW and not clouds:
                 labels.popitem(last=False)
                 unmatched += 1
-        if clouds:
-            first_stamp = next(iter(clouds))
-            raise mismatch(first_stamp, "no label cloud with this stamp")
+        for stamp, (raw, msg, lab) in clouds.items():  # the end of the log: no more label clouds
+            if lab is None:
+                dropped.append(stamp)
+                continue
+            scan = self._scan(raw, msg, index, False, lab)
+            index += 1
+            if scan is not None:
+                yield scan
+        if dropped:
+            if index == 0:
+                raise mismatch(dropped[0], "no label cloud with this stamp (no cloud matched a label cloud)")
+            log.warning(
+                "%s: %d of %d clouds on %s dropped: no label cloud on %s with the same stamp "
+                "(first at stamp %d ns)",
+                self.path,
+                len(dropped),
+                index + len(dropped),
+                cloud_topic,
+                label_topic,
+                dropped[0],
+            )
         if labels or unmatched:
             log.warning(
                 "%s: %d label clouds on %s matched no cloud", self.path, len(labels) + unmatched, label_topic
