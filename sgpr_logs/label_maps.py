@@ -146,6 +146,12 @@ class LabelMap:
             raise ConfigError(
                 f"cannot read label map: {exc.strerror}", path=path, option=LABEL_MAP_OPTION
             ) from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(
+                f"label map is not UTF-8 text (byte {exc.start}): give a YAML file",
+                path=path,
+                option=LABEL_MAP_OPTION,
+            ) from None
         except yaml.YAMLError as exc:
             raise ConfigError(
                 f"label map is not valid YAML: {exc}", path=path, option=LABEL_MAP_OPTION

@@ -135,6 +135,15 @@ def test_bad_yaml_is_a_config_error_naming_file_and_option(tmp_path: Path, text:
     assert str(p) in str(err.value) and "--label-map" in str(err.value)
 
 
+def test_binary_label_map_is_a_config_error_naming_file_and_option(tmp_path: Path):
+    p = tmp_path / "map.bin"
+    p.write_bytes(b"nodes: {1: car}\n\xff\xfe\x00\x81 binary")
+    with pytest.raises(ConfigError) as err:
+        LabelMap.resolve(p)
+    text = str(err.value)
+    assert "not UTF-8" in text and str(p) in text and text.endswith("(use --label-map)") and "\n" not in text
+
+
 def test_unknown_map_name_lists_the_choices():
     with pytest.raises(ConfigError, match="semantickitti-train"):
         LabelMap.resolve("no-such-taxonomy")
