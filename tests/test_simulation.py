@@ -195,7 +195,20 @@ def test_cli_writes_log_and_preview(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "args",
-    [["--label-noise", "2"], ["--format", "zip"], ["--block-size", "ten"], ["--route", "loop-ccw,fly"]],
+    [
+        ["--label-noise", "2"],
+        ["--format", "zip"],
+        ["--block-size", "ten"],
+        ["--route", "loop-ccw,fly"],
+        ["--loop-blocks", "0x0"],
+        ["--loop-blocks", "9x9"],
+        ["--block-size", "20-100000"],
+        ["--range-noise", "-1"],
+        ["--seed", "-5"],
+        ["--town-seed", "-1"],
+        ["--occlusion-deg", "400"],
+        ["--dropout", "1"],
+    ],
 )
 def test_cli_bad_options_exit_2(tmp_path, capsys, args):
     from sgpr_logs.cli import main
@@ -204,7 +217,9 @@ def test_cli_bad_options_exit_2(tmp_path, capsys, args):
         main(["simulate", "-o", str(tmp_path / "x.mcap"), "--length", "20", *args])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and "(use --" in err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert f"(use {args[0]})" in err or f"(use {args[0]} or" in err
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_cli_defaults_are_library_defaults():

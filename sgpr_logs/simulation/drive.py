@@ -52,6 +52,11 @@ class DriveConfig:
     leading_share: float = 0.25  # share of the drive with a vehicle ahead in the lane
     start_ns: int = 1_600_000_000_000_000_000
 
+    def __post_init__(self) -> None:
+        w, h = self.loop_blocks
+        if w < 1 or h < 1:
+            raise ConfigError(f"loop size {w}x{h}: need at least 1x1 blocks", option="--loop-blocks")
+
 
 @dataclass
 class Route:
@@ -108,7 +113,7 @@ def _return_path(start, prev, goal, banned_last, lo, hi, visited, length) -> lis
             w = length(node, nb) * (5.0 if _edge(node, nb) in visited else 1.0)
             tie += 1
             heapq.heappush(heap, (cost + w, tie, nb, node, (*path, nb)))
-    raise ConfigError("the street grid is too small to plan the route", option="--blocks")
+    raise ConfigError("the street grid is too small to plan the route", option="--loop-blocks or --route")
 
 
 def _detour(ring: list, prev, nxt: str | None, lo, hi, rng: np.random.Generator) -> list:
@@ -142,7 +147,10 @@ def plan_route(town: Town, cfg: DriveConfig, rng: np.random.Generator) -> Route:
     lo, hi = (1, 1), (nx - 2, ny - 2)
     w, h = cfg.loop_blocks
     if hi[0] - lo[0] < w or hi[1] - lo[1] < h:
-        raise ConfigError("the town is too small for the loop", option="--blocks")
+        raise ConfigError(
+            f"the town is too small for a {w}x{h} loop (at most {hi[0] - lo[0]}x{hi[1] - lo[1]} blocks)",
+            option="--loop-blocks",
+        )
 
     def length(a, b) -> float:
         return float(abs(town.xs[a[0]] - town.xs[b[0]]) + abs(town.ys[a[1]] - town.ys[b[1]]))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sgpr_logs.errors import ConfigError
 from sgpr_logs.simulation import scene as sc
 from sgpr_logs.simulation.scene import Boxes, Scene
 
@@ -32,6 +33,18 @@ class LidarConfig:
     occlusion_deg: float = 0.0  # blocked azimuth sector centred behind the sensor (mount, roof box)
     rate_hz: float = 10.0
     quantize_m: float = 0.0  # round coordinates to this step (0: off); a power of two compresses best
+
+    def __post_init__(self) -> None:
+        if not self.range_noise_m >= 0:
+            raise ConfigError(f"range noise {self.range_noise_m} m is negative", option="--range-noise")
+        if not 0 <= self.dropout < 1:
+            raise ConfigError(f"dropout {self.dropout} is not a share in [0, 1)", option="--dropout")
+        if not 0 <= self.occlusion_deg < 360:
+            raise ConfigError(
+                f"occlusion {self.occlusion_deg} deg is not in [0, 360)", option="--occlusion-deg"
+            )
+        if not self.quantize_m >= 0:
+            raise ConfigError(f"quantize step {self.quantize_m} m is negative", option="--quantize")
 
     def elevations(self) -> np.ndarray:
         """Beam elevations in radians, lowest first."""

@@ -43,6 +43,10 @@ class SimConfig:
     label_noise: float = 0.0  # share of points given a wrong label (0..1); ~0.3 is RangeNet++-like
 
     def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise ConfigError(f"seed {self.seed} is negative", option="--seed")
+        if self.town_seed is not None and self.town_seed < 0:
+            raise ConfigError(f"town seed {self.town_seed} is negative", option="--town-seed")
         if not 0.0 <= self.label_noise <= 1.0:
             raise ConfigError(
                 f"label noise {self.label_noise} is not a share in 0..1", option="--label-noise"

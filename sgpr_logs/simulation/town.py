@@ -11,10 +11,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sgpr_logs.errors import ConfigError
 from sgpr_logs.simulation import scene as sc
 from sgpr_logs.simulation.scene import Boxes, Cylinders, Ellipsoids, GroundRaster, Scene
 
 BLOCK_STYLES = ("residential", "commercial", "park", "industrial")
+MIN_BLOCK_M = 20.0
+MAX_BLOCK_M = 300.0  # 7 x 6 streets of 300 m blocks: a 2 x 1.7 km town, about 55 M raster cells
+MAX_RASTER_CELLS = 80e6
 
 
 @dataclass(frozen=True)
@@ -31,6 +35,26 @@ class TownConfig:
     change_share: float = 0.3  # parked vehicles that appear, vanish or move during the drive
     raster_resolution_m: float = 0.25
     margin_m: float = 90.0
+
+    def __post_init__(self) -> None:
+        # Bounded up front: the ground raster grows with the square of the town's extent.
+        if not MIN_BLOCK_M <= self.block_min_m <= self.block_max_m <= MAX_BLOCK_M:
+            raise ConfigError(
+                f"block size {self.block_min_m:g}-{self.block_max_m:g} m: "
+                f"need {MIN_BLOCK_M:g} <= MIN <= MAX <= {MAX_BLOCK_M:g}",
+                option="--block-size",
+            )
+        if self.streets_x < 4 or self.streets_y < 4:
+            raise ConfigError("the town needs at least 4 x 4 streets", option="TownConfig.streets_x/_y")
+        if not self.raster_resolution_m > 0 or not self.margin_m >= 0:
+            raise ConfigError("raster resolution must be positive and the margin not negative")
+        extent = np.array([self.streets_x - 1, self.streets_y - 1]) * self.block_max_m + 2 * self.margin_m
+        cells = float(np.prod(np.ceil(extent / self.raster_resolution_m)))
+        if cells > MAX_RASTER_CELLS:
+            raise ConfigError(
+                f"the town would need a ground raster of {cells:.3g} cells (at most {MAX_RASTER_CELLS:.3g})",
+                option="--block-size",
+            )
 
 
 @dataclass(frozen=True)
