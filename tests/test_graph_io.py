@@ -213,3 +213,17 @@ def test_label_error_names_log_topic_and_option(tmp_path: Path):
         write_keyframe_graphs(scans, tmp_path, lambda ps: True, lambda xyz, labels: None, source="drive.mcap")
     text = err.value.one_line()
     assert "drive.mcap" in text and "/points" in text and "--label" in text
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002])
+def test_written_files_get_normal_permissions(tmp_path: Path, umask: int):
+    import os
+    import stat
+
+    old = os.umask(umask)
+    try:
+        path = write_graph(tmp_path / "g.json", sample_graph())
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+    assert os.umask(old) == old  # the umask is left as it was
