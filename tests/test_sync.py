@@ -147,3 +147,30 @@ def test_empty_cloud_is_a_scan_but_not_a_posed_scan(tmp_path, caplog):
     assert [s.num_points for s in scans].count(0) == 1 and len(scans) == 4
     assert len(posed) == 3 and all(p.scan.num_points == 200 for p in posed)
     assert "1 empty clouds skipped" in caplog.text
+
+
+def test_zero_pose_stamps_take_log_time_with_one_warning(tmp_path, caplog):
+    from dataclasses import replace
+
+    from reader_log_fixtures import header
+
+    msgs = []
+    for m in sim_messages(n_scans=4):
+        if m.topic == "/odom":
+            m = Msg(m.topic, m.msgtype, m.log_time_ns, replace(m.msg, header=header(0, "odom")))
+        msgs.append(m)
+    path = write_log(tmp_path / "zero.mcap", "mcap", msgs)
+    with caplog.at_level(logging.WARNING), open_log(path) as log:
+        out = list(posed_scans(log))
+    assert len(out) == 4
+    for ps in out:  # odometry log time is its stamp + 1 us: the pose is the same within 0.2 mm
+        np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
+    zero = [r.getMessage() for r in caplog.records if "zero header stamps" in r.getMessage()]
+    assert len(zero) == 1 and "/odom" in zero[0]
+
+
+def test_stamp_source_log_stamps_poses_by_log_time(tmp_path):
+    path = write_log(tmp_path / "s.mcap", "mcap", sim_messages(n_scans=2))
+    with open_log(path, ReadOptions(stamp_source="log")) as log:
+        stamps = [s.stamp_ns for s in log.pose_samples(["/odom"])]
+    assert stamps and all(s % 1_000_000 == 1000 for s in stamps)  # odometry log time: stamp + 1 us

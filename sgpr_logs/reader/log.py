@@ -116,10 +116,17 @@ class Log:
         """Pose samples of pose / TF topics, stamped by the configured stamp source."""
         use_log = self.options.stamp_source == "log"
         types = self.topics()
+        warned: set[str] = set()
+
+        def zero_stamp(topic: str) -> None:
+            if topic not in warned:
+                warned.add(topic)
+                log.warning("%s: %s has zero header stamps; using log time", self.path, topic)
+
         for raw in self.container.messages(topics):
             msgtype = raw.msgtype or types[raw.topic].msgtype
             msg = self.container.decode(raw)
-            yield from pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log)
+            yield from pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log, zero_stamp)
 
     def _stamp(self, msg, raw: RawMessage) -> int:
         if self.options.stamp_source == "log":

@@ -3,6 +3,8 @@ PoseWithCovarianceStamped and tf2_msgs/TFMessage messages."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from sgpr_logs.records import PoseSample
@@ -37,16 +39,36 @@ def _sample(stamp_ns: int, parent: str, child: str, t, q, topic: str, is_static:
     )
 
 
-def pose_samples(msg, msgtype: str, topic: str, log_time_ns: int, use_log_time: bool) -> list[PoseSample]:
+def pose_samples(
+    msg,
+    msgtype: str,
+    topic: str,
+    log_time_ns: int,
+    use_log_time: bool,
+    on_zero_stamp: Callable[[str], None] | None = None,
+) -> list[PoseSample]:
     """The samples one message carries (a TFMessage may carry many); invalid ones are skipped.
 
+    A zero header stamp (a recorder that never set it) takes the log time, as clouds do, and
+    calls `on_zero_stamp(topic)`; static transforms keep theirs (their stamp is not used).
     PoseStamped and PoseWithCovarianceStamped name no child frame: child is "".
     """
+
+    def stamp_of(header, static: bool = False) -> int:
+        if use_log_time:
+            return log_time_ns
+        stamp = _stamp_ns(header)
+        if stamp == 0 and not static:
+            if on_zero_stamp is not None:
+                on_zero_stamp(topic)
+            return log_time_ns
+        return stamp
+
     out: list[PoseSample | None] = []
     if msgtype == TF_MESSAGE:
         static = topic.rstrip("/").endswith("tf_static")
         for tr in msg.transforms:
-            stamp = log_time_ns if use_log_time else _stamp_ns(tr.header)
+            stamp = stamp_of(tr.header, static)
             out.append(
                 _sample(
                     stamp,
@@ -59,7 +81,7 @@ def pose_samples(msg, msgtype: str, topic: str, log_time_ns: int, use_log_time: 
                 )
             )
     else:
-        stamp = log_time_ns if use_log_time else _stamp_ns(msg.header)
+        stamp = stamp_of(msg.header)
         parent = msg.header.frame_id
         if msgtype == ODOMETRY:
             pose, child = msg.pose.pose, msg.child_frame_id
