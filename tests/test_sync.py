@@ -174,3 +174,24 @@ def test_stamp_source_log_stamps_poses_by_log_time(tmp_path):
     with open_log(path, ReadOptions(stamp_source="log")) as log:
         stamps = [s.stamp_ns for s in log.pose_samples(["/odom"])]
     assert stamps and all(s % 1_000_000 == 1000 for s in stamps)  # odometry log time: stamp + 1 us
+
+
+def test_namespaced_tf_pose_topic_reads_it_and_its_static_sibling(tmp_path):
+    msgs = []
+    for m in sim_messages(n_scans=3):
+        if m.topic in ("/odom", "/ground_truth/odom"):
+            continue
+        if m.topic in ("/tf", "/tf_static"):
+            m = Msg("/robot1" + m.topic, m.msgtype, m.log_time_ns, m.msg)
+        msgs.append(m)
+    # Another robot's tree on the global /tf: not part of robot1's.
+    msgs.append(Msg("/tf", TFM, T0 + 5, tf_msg([(T0, "r2/odom", "r2/base_link", np.eye(4))])))
+    path = write_log(tmp_path / "ns.mcap", "mcap", msgs)
+    with open_log(path, ReadOptions(pose_topic="/robot1/tf")) as log:
+        assert log.roles.pose_source == "tf"
+        assert log.roles.tf_topics == ("/robot1/tf", "/robot1/tf_static")
+        out = list(posed_scans(log))
+    assert len(out) == 3
+    for ps in out:
+        np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
+        assert ps.extras["fixed_frame"] == "odom"

@@ -62,6 +62,16 @@ def _require(
     return info
 
 
+def _tf_with_sibling(topics: dict[str, TopicInfo], name: str) -> tuple[str, ...]:
+    """A named TF topic and its `tf` / `tf_static` sibling in the same namespace, if the log has it
+    (`/robot1/tf` with `/robot1/tf_static`); the global /tf, /tf_static are another tree then."""
+    ns, _, leaf = name.rstrip("/").rpartition("/")
+    other = {"tf": "tf_static", "tf_static": "tf"}.get(leaf)
+    sibling = f"{ns}/{other}" if other else None
+    found = sibling is not None and sibling in topics and topics[sibling].msgtype == TF_MESSAGE
+    return tuple(sorted({name, sibling} if found else {name}, key=lambda t: t.endswith("tf_static")))
+
+
 def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True) -> TopicRoles:
     """Roles from the log's topics and the user's ReadOptions (explicit choices always win).
 
@@ -117,7 +127,8 @@ def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True
             pose_topic = _require(
                 topics, opts.pose_topic, "--pose-topic", (*POSE_TYPES, TF_MESSAGE), "pose"
             ).name
-            if topics[pose_topic].msgtype == TF_MESSAGE:
+            if topics[pose_topic].msgtype == TF_MESSAGE:  # a namespaced TF topic: /robot1/tf
+                tf_topics = _tf_with_sibling(topics, pose_topic)
                 pose_source, pose_topic = "tf", None
     else:
         odo = [t for t in pose_like if not looks_like_ground_truth(t.name) and t.name != gt_topic]
