@@ -48,6 +48,8 @@ class DetectConfig:
     geometry_check: bool = True
     geometry_mode: str = "2d"
     geometry_min_inliers: int = 6
+    geometry_min_inlier_ratio: float = 0.3  # of the smaller graph's nodes
+    geometry_max_offset_m: float | None = 3.0  # planar offset of the match; None: any
     geometry_inlier_m: float = 1.0
     geometry_iterations: int = 1000
     seed: int = 0
@@ -103,6 +105,7 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
         "geometry_check": (bool,),
         "geometry_mode": (str,),
         "geometry_min_inliers": (int,),
+        "geometry_min_inlier_ratio": (int, float),
         "geometry_inlier_m": (int, float),
         "geometry_iterations": (int,),
         "seed": (int,),
@@ -113,7 +116,14 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
         "pair_time_gap_s": (int, float),
         "read": (dict,),
     }
-    optional = {"keyframe_distance_m", "keyframe_angle_deg", "keyframe_time_s", "weights", "label_map"}
+    optional = {
+        "keyframe_distance_m",
+        "keyframe_angle_deg",
+        "keyframe_time_s",
+        "weights",
+        "label_map",
+        "geometry_max_offset_m",
+    }
     for name, allowed in types.items():
         value = getattr(cfg, name)
         bad_bool = isinstance(value, bool) and bool not in allowed
@@ -157,6 +167,9 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
     _check(cfg.block_size >= 1, "block_size", f"must be at least 1, got {cfg.block_size}", path)
     _check(cfg.workers >= 1, "workers", f"must be at least 1, got {cfg.workers}", path)
     _check(cfg.geometry_min_inliers >= 2, "geometry_min_inliers", "must be at least 2", path)
+    _check(
+        0.0 <= cfg.geometry_min_inlier_ratio <= 1.0, "geometry_min_inlier_ratio", "must lie in [0, 1]", path
+    )
     _check(cfg.geometry_iterations >= 1, "geometry_iterations", "must be at least 1", path)
     _check(
         cfg.revisit_radius_m < cfg.negative_radius_m,

@@ -94,9 +94,17 @@ def estimate_relative_pose(
     inlier_m: float = 1.0,
     iterations: int = 1000,
     min_inliers: int = 6,
+    min_inlier_ratio: float = 0.0,
+    max_offset_m: float | None = None,
     seed: int | tuple[int, ...] = 0,
 ) -> RelativePose:
-    """RANSAC over class-consistent node correspondences; `ok` when at least `min_inliers` agree."""
+    """RANSAC over class-consistent node correspondences.
+
+    `ok` when at least `min_inliers` nodes, and at least `min_inlier_ratio` of the smaller graph's
+    nodes, agree, and (with `max_offset_m`) the match lies within that planar distance of the
+    query: two keyframes of one street a few metres apart are geometrically consistent too, and
+    it is the estimated offset, not the node count, that tells a revisit from its neighbours.
+    """
     cq = np.asarray(query_graph.classes, dtype=np.int64)
     cm = np.asarray(match_graph.classes, dtype=np.int64)
     gq, gm = _gravity(query_graph), _gravity(match_graph)
@@ -178,4 +186,7 @@ def estimate_relative_pose(
     Gq[:3, :3], Gm[:3, :3] = gq, gm
     T = Gq.T @ T2 @ Gm  # back from the gravity-aligned frames to the sensor frames
     n_in = len(pairs_q)
-    return RelativePose(n_in >= min_inliers, T, n_in, residual)
+    ok = n_in >= min_inliers and n_in >= min_inlier_ratio * min(len(cq), len(cm))
+    if max_offset_m is not None:
+        ok = ok and float(np.hypot(T2[0, 3], T2[1, 3])) <= max_offset_m
+    return RelativePose(ok, T, n_in, residual)

@@ -482,6 +482,8 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
             inlier_m=cfg.geometry_inlier_m,
             iterations=cfg.geometry_iterations,
             min_inliers=cfg.geometry_min_inliers,
+            min_inlier_ratio=cfg.geometry_min_inlier_ratio,
+            max_offset_m=cfg.geometry_max_offset_m,
             seed=(cfg.seed, q, m),
         )
         ok[i] = r.ok

@@ -84,3 +84,19 @@ def test_seeded_results_are_reproducible() -> None:
     a = estimate_relative_pose(G(cls, xq), G(cls, xm), seed=(7, 1, 2))
     b = estimate_relative_pose(G(cls, xq), G(cls, xm), seed=(7, 1, 2))
     assert np.array_equal(a.T_query_match, b.T_query_match) and a.inliers == b.inliers
+
+
+def test_offset_and_inlier_ratio_rules() -> None:
+    cls, xq = _scene()
+    T = _transform(10.0, [6.0, 1.0, 0.0])  # the same street 6 m further on: consistent, but not a revisit
+    xm = (xq - T[:3, 3]) @ T[:3, :3]
+    r = estimate_relative_pose(G(cls, xq), G(cls, xm))
+    assert r.ok and np.allclose(r.T_query_match[:3, 3], T[:3, 3], atol=0.05)
+    assert not estimate_relative_pose(G(cls, xq), G(cls, xm), max_offset_m=3.0).ok
+    assert estimate_relative_pose(G(cls, xq), G(cls, xm), max_offset_m=7.0).ok
+    # 8 of 40 nodes agree: enough by count, too few by share.
+    cm = cls.copy()
+    cm[8:] = (cm[8:] + 1) % 12
+    few = estimate_relative_pose(G(cls, xq), G(cm, xm), min_inliers=6)
+    assert few.ok and few.inliers == 8
+    assert not estimate_relative_pose(G(cls, xq), G(cm, xm), min_inliers=6, min_inlier_ratio=0.3).ok
