@@ -47,6 +47,7 @@ class TrainConfig:
 
     epochs: int = 40
     anchors_per_batch: int = 32
+    anchors_per_epoch: int = 0  # a random subset of this many anchors per epoch (0: every keyframe)
     learning_rate: float = 1e-3
     weight_decay: float = 5e-4
     positive_m: float = 3.0
@@ -329,6 +330,8 @@ class Trainer:
             perm = rng.permutation(len(a.xyz))
             batches += [(li, perm[i : i + p]) for i in range(0, len(perm), p) if len(perm[i : i + p]) >= 2]
         order = rng.permutation(len(batches))
+        if self.config.anchors_per_epoch > 0:
+            order = order[: max(1, self.config.anchors_per_epoch // p)]
         losses = []
         self.net.train()
         for n, bi in enumerate(order):
