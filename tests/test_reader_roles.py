@@ -121,3 +121,34 @@ def test_pose_stamped_child_is_unnamed(tmp_path):
     with open_log(path) as log:
         samples = list(log.pose_samples(["/pose"]))
     assert len(samples) == 20 and samples[0].parent_frame == "world" and samples[0].child_frame == ""
+
+
+def test_empty_topics_play_no_role_unless_named():
+    tfm = "tf2_msgs/msg/TFMessage"
+    topics = _topics(
+        ("/c", PC2, 5),
+        ("/c_raw", PC2, 0),
+        ("/odom", ODOM, 9),
+        ("/amcl_pose", POSE, 0),
+        ("/gt/odom", ODOM, 0),
+        ("/tf", tfm, 0),
+    )
+    r = resolve_roles(topics, ReadOptions())
+    assert (r.cloud_topic, r.pose_topic, r.gt_source, r.tf_topics) == ("/c", "/odom", "none", ())
+    only_empty_tf = _topics(("/c", PC2, 5), ("/tf", tfm, 0))
+    assert resolve_roles(only_empty_tf, ReadOptions()).pose_source == "none"
+    for opts, option in (
+        (ReadOptions(cloud_topic="/c_raw"), "--cloud-topic"),
+        (ReadOptions(pose_topic="/amcl_pose"), "--pose-topic"),
+        (ReadOptions(pose_topic="/tf"), "--pose-topic"),
+        (ReadOptions(gt_topic="/gt/odom"), "--gt-topic"),
+    ):
+        with pytest.raises(TopicError) as err:
+            resolve_roles(topics, opts)
+        assert "has no messages" in str(err.value) and str(err.value).endswith(f"(use {option})")
+    with pytest.raises(TopicError, match="no PointCloud2 topic with messages"):
+        resolve_roles(_topics(("/c", PC2, 0), ("/odom", ODOM, 3)), ReadOptions())
+    # An index that counts nothing (all zero) says nothing about emptiness: topics still count.
+    unknown = _topics(("/c", PC2, 0), ("/odom", ODOM, 0))
+    r = resolve_roles(unknown, ReadOptions())
+    assert (r.cloud_topic, r.pose_topic) == ("/c", "/odom")

@@ -48,6 +48,12 @@ def describe(topics: list[TopicInfo]) -> str:
     )
 
 
+def _counts_known(topics: dict[str, TopicInfo]) -> bool:
+    """False when the index counts nothing at all (an MCAP summary without per-channel counts):
+    then a count of 0 says nothing and no topic is taken for empty."""
+    return any(t.count > 0 for t in topics.values())
+
+
 def _require(
     topics: dict[str, TopicInfo], name: str, option: str, types: tuple[str, ...], what: str
 ) -> TopicInfo:
@@ -59,6 +65,10 @@ def _require(
     if info.msgtype not in types:
         allowed = ", ".join(t.replace("/msg/", "/") for t in types)
         raise TopicError(f"is {info.msgtype.replace('/msg/', '/')}, not {allowed}", topic=name, option=option)
+    if info.count == 0 and _counts_known(topics):
+        same = [t for t in topics.values() if t.msgtype in types and t.count > 0]
+        listed = f"; {what} topics with messages: {describe(same)}" if same else ""
+        raise TopicError(f"has no messages in this log{listed}", topic=name, option=option)
     return info
 
 
@@ -76,7 +86,11 @@ def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True
     """Roles from the log's topics and the user's ReadOptions (explicit choices always win).
 
     With `require_cloud=False` a missing or ambiguous cloud leaves `cloud_topic` "" (for `info`)."""
-    clouds = [t for t in topics.values() if t.msgtype == POINTCLOUD2]
+    # Topics without messages (`ros2 bag record -a` records every advertised topic) play no role
+    # unless named; a named empty topic is an error in `_require`.
+    known = _counts_known(topics)
+    full = {n: t for n, t in topics.items() if t.count > 0 or not known}
+    clouds = [t for t in full.values() if t.msgtype == POINTCLOUD2]
     if opts.label_topic:
         _require(topics, opts.label_topic, "--label-topic", (POINTCLOUD2,), "PointCloud2")
     if opts.cloud_topic:
@@ -87,7 +101,9 @@ def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True
             candidates = [TopicInfo("", POINTCLOUD2, 0)]
         if not candidates:
             others = describe(list(topics.values())) or "none"
-            raise TopicError(f"no PointCloud2 topic in the log (topics: {others})", option="--cloud-topic")
+            empty = [t for t in topics.values() if t.msgtype == POINTCLOUD2 and t.name != opts.label_topic]
+            what = "no PointCloud2 topic with messages" if empty else "no PointCloud2 topic"
+            raise TopicError(f"{what} in the log (topics: {others})", option="--cloud-topic")
         if len(candidates) > 1:
             raise TopicError(
                 f"{len(candidates)} PointCloud2 topics, pick the cloud: {describe(candidates)}",
@@ -99,8 +115,8 @@ def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True
             "is the cloud topic; a label topic must be a second topic", topic=cloud, option="--label-topic"
         )
 
-    tf_topics = tuple(t for t in TF_TOPICS if t in topics and topics[t].msgtype == TF_MESSAGE)
-    pose_like = [t for t in topics.values() if t.msgtype in POSE_TYPES]
+    tf_topics = tuple(t for t in TF_TOPICS if t in full and full[t].msgtype == TF_MESSAGE)
+    pose_like = [t for t in full.values() if t.msgtype in POSE_TYPES]
     gt_like = [t for t in pose_like if looks_like_ground_truth(t.name)]
 
     if opts.gt_file:
