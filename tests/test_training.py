@@ -119,3 +119,20 @@ def test_bad_training_config() -> None:
         TrainConfig(coordinates="polar")
     with pytest.raises(ConfigError):
         Trainer([], [], TINY, "x.pt")
+
+
+def test_near_negatives_join_the_batch_and_the_ranking(tmp_path: Path, sets: tuple[list, list]) -> None:
+    cfg = dataclasses.replace(TINY, near_negative_m=12.0)
+    trainer = Trainer(*sets, cfg, tmp_path / "m.pt")
+    a = trainer.train_arrays[0]
+    anchors = np.arange(8)
+    idx = trainer._partners(a, anchors, trainer._mine(np.random.default_rng(0))[0], np.random.default_rng(1))
+    assert len(idx) == 4 * len(anchors)
+    near = a.distances[anchors, idx[24:]]
+    assert ((near > 4.5) & (near <= 12.0)).mean() > 0.5
+    # a pair 6 m apart ranked above the positive costs loss only with near negatives on
+    d = np.array([[0, 1, 6, 50], [1, 0, 6, 50], [6, 6, 0, 50], [50, 50, 50, 0]], dtype=np.float64)
+    logits = torch.tensor([[0, 2.0, 5.0, -5], [2.0, 0, 5.0, -5], [5.0, 5.0, 0, -5], [-5, -5, -5, 0]])
+    _, off = batch_loss(logits, d, TINY)
+    _, on = batch_loss(logits, d, cfg)
+    assert on["rank"] > off["rank"] + 1.0

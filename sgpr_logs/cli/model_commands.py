@@ -47,6 +47,9 @@ def train(
     pair_order: Annotated[str, typer.Option(help="How the two score orders combine.")] = "mean",
     anchors: Annotated[int, typer.Option(help="Anchor keyframes per batch (3x graphs).")] = 32,
     anchors_per_epoch: Annotated[int, typer.Option(help="Anchors drawn per epoch (0: all keyframes).")] = 0,
+    near_negative: Annotated[
+        float, typer.Option(help="Also rank places 1.5 x 3 m .. this far below positives (0: off).")
+    ] = 0.0,
     learning_rate: Annotated[float, typer.Option(help="Adam learning rate (cosine decay).")] = 1e-3,
     time_budget: Annotated[float, typer.Option(help="Stop after this many minutes (0: none).")] = 0.0,
     init_weights: Annotated[Path | None, typer.Option(help="Start from these weights.")] = None,
@@ -71,6 +74,7 @@ def train(
         anchors_per_batch=anchors,
         anchors_per_epoch=anchors_per_epoch,
         learning_rate=learning_rate,
+        near_negative_m=near_negative,
         time_budget_s=time_budget * 60.0,
         init_weights=None if init_weights is None else str(init_weights),
     )

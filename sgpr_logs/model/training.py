@@ -60,6 +60,10 @@ class TrainConfig:
     revisit_positive: float = 0.7  # prefer a positive from another time when there is one
     same_scan_positive: float = 0.15
     negative_weight: float = 2.0
+    # > 0: each anchor also gets a keyframe 1.5 x positive_m .. near_negative_m away (another
+    # visit when there is one), and the ranking term puts every pair beyond 1.5 x positive_m
+    # below the row's positives: the top-1 match must be the nearest place, not the next one.
+    near_negative_m: float = 0.0
     ranking_weight: float = 1.0
     mirror: bool = True
     rotate: bool = True
@@ -166,17 +170,18 @@ def batch_loss(
     off_diagonal = ~torch.eye(len(d), dtype=torch.bool)
     pos = (d <= config.positive_m) & off_diagonal
     neg = d >= config.negative_m
+    rank_neg = d > 1.5 * config.positive_m if config.near_negative_m > 0 else neg
     if not pos.any() or not neg.any():
         zero = logits.sum() * 0.0
         return zero, {"loss": 0.0}
     bce = F.binary_cross_entropy_with_logits(logits, pos.to(logits.dtype), reduction="none")
     loss = bce[pos].mean() + config.negative_weight * bce[neg].mean()
-    rows = pos.any(dim=1) & neg.any(dim=1)
+    rows = pos.any(dim=1) & rank_neg.any(dim=1)
     rank = torch.zeros(())
     if config.ranking_weight > 0 and rows.any():
         ninf = torch.tensor(-math.inf)
         lp = torch.where(pos, logits, ninf)[rows]
-        la = torch.where(pos | neg, logits, ninf)[rows]
+        la = torch.where(pos | rank_neg, logits, ninf)[rows]
         rank = (torch.logsumexp(la, dim=1) - torch.logsumexp(lp, dim=1)).mean()
         loss = loss + config.ranking_weight * rank
     return loss, {"loss": float(loss.detach()), "rank": float(rank.detach())}
@@ -320,7 +325,15 @@ class Trainer:
             else:
                 positives[r] = rng.choice(near)
         negatives = hard[anchors, rng.integers(0, hard.shape[1], len(anchors))]
-        return np.concatenate([anchors, positives, negatives])
+        if c.near_negative_m <= 0:
+            return np.concatenate([anchors, positives, negatives])
+        near_negatives = np.empty(len(anchors), dtype=np.int64)
+        for r in range(len(anchors)):
+            band = np.flatnonzero((d[r] > 1.5 * c.positive_m) & (d[r] <= c.near_negative_m))
+            other = band[dt[r, band] >= c.time_gap_s]
+            pool = other if len(other) else band
+            near_negatives[r] = rng.choice(pool) if len(pool) else negatives[r]
+        return np.concatenate([anchors, positives, negatives, near_negatives])
 
     def _train_epoch(self, rng: np.random.Generator, gen: torch.Generator) -> dict[str, float]:
         hard = self._mine(rng)
