@@ -24,7 +24,7 @@ class DetectConfig:
 
     # Acceptance of a candidate.
     threshold: float = 0.5
-    top_k: int = 1
+    top_k: int = 3  # best matches per query sent to the geometric check
     all_queries: bool = False
     # Exclusion window: a match must be at least this much earlier in time AND in travelled
     # distance, so that neither the previous keyframes nor standing still count as a loop.
@@ -47,7 +47,7 @@ class DetectConfig:
     # Geometric verification of candidates (relative pose from the two graphs).
     geometry_check: bool = True
     geometry_mode: str = "2d"
-    geometry_min_inliers: int = 6
+    geometry_min_inliers: int = 10
     geometry_min_inlier_ratio: float = 0.3  # of the smaller graph's nodes
     geometry_max_offset_m: float | None = 3.0  # planar offset of the match; None: any
     geometry_inlier_m: float = 1.0

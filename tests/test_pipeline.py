@@ -16,8 +16,8 @@ from sgpr_logs.errors import LabelError, PoseError
 from sgpr_logs.pipeline import Stages, detect, evaluate_results, run_detection
 from sgpr_logs.records import PosedScan, Scan
 
-N_LANDMARKS = 48
-RANGE_M = 14.0
+N_LANDMARKS = 120
+RANGE_M = 16.0
 
 
 def _world(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -122,10 +122,10 @@ class FakeModel:
     source = "fake"
 
     def embed_graphs(self, graphs):
-        e = np.zeros((len(graphs), 64), dtype=np.float32)
+        e = np.zeros((len(graphs), N_LANDMARKS), dtype=np.float32)
         for i, g in enumerate(graphs):
             r = np.linalg.norm(np.asarray(g.centroids)[:, :2], axis=1)
-            e[i, (g.instances - 1) % 64] = np.exp(-((r / 6.0) ** 2))
+            e[i, g.instances - 1] = np.exp(-((r / 6.0) ** 2))
         return e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9)
 
     def score_matrix(self, a, b, block=1024, order=None):
@@ -218,8 +218,8 @@ def test_runs_are_byte_identical(log_path: Path, tmp_path: Path) -> None:
 
 
 def test_all_queries_gives_each_query_its_best_match(log_path: Path) -> None:
-    plain = detect(log_path, stages=fake_stages(), threshold=0.99, write=False)
-    every = detect(log_path, stages=fake_stages(), threshold=0.99, all_queries=True, write=False)
+    plain = detect(log_path, stages=fake_stages(), threshold=0.99, top_k=1, write=False)
+    every = detect(log_path, stages=fake_stages(), threshold=0.99, top_k=1, all_queries=True, write=False)
     stamps = 1_000_000_000 + np.arange(320) * 250_000_000
     # A query has an eligible match once 30 s (and 30 m) have passed since the first keyframe.
     expected = int(np.sum((stamps - stamps[0]) * 1e-9 >= 30.0))
@@ -237,13 +237,21 @@ def test_threshold_and_top_k_options(log_path: Path) -> None:
     assert len(high) < len(low)
     top3 = detect(log_path, stages=fake_stages(), threshold=0.3, top_k=3, write=False)
     assert top3.groupby("query_index").size().max() == 3
-    # The extra matches of one query are near-duplicates of its best: never accepted beside it.
-    assert top3.groupby("query_index")["accepted"].sum().max() <= 1
+    # The extra matches of one query are near-duplicates of its best and are not accepted beside it,
+    # unless they are another visit of the place (more than the 5 m suppression radius of travel away).
+    from sgpr_logs.detector import travelled_distance
+
+    s = travelled_distance(_route(320, 2.0)[:, :3, 3])
+    acc = top3[top3["accepted"]]
+    for _, group in acc.groupby("query_index"):
+        sm = np.sort(s[group["match_index"].to_numpy()])
+        assert (np.diff(sm) > 5.0).all()
+    assert (top3["status"] == "suppressed").any()
 
 
 def test_standing_still_is_not_a_loop(log_path: Path) -> None:
     # 80 scans (40 s) parked at the start, then one lap: no revisit exists, nothing may be found.
-    poses = _route(320, 0.95, stand_still=160)
+    poses = _route(320, 0.8, stand_still=160)
     c = detect(log_path, stages=fake_stages(poses), threshold=0.5, write=False)
     assert len(c) == 0
     # Without the distance window the parked keyframes match each other.

@@ -98,7 +98,9 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
     assert eff.read["cloud_topic"] == "/lidar/points" and eff.all_queries
     cand = read_candidates(out / "loop_candidates.csv")
     kf = np.genfromtxt(out / "keyframes.csv", delimiter=",", names=True)
-    assert len(kf) > 20 and len(cand) > 0 and cand["query_index"].is_unique
+    best = cand[cand["rank"] == 0]
+    assert len(kf) > 20 and len(best) > 0 and best["query_index"].is_unique
+    assert (cand.loc[cand["rank"] > 0, "score"] >= 0.4).all()  # only the best is kept below threshold
     # The simulated log carries ground truth: keyframes.csv has it and the evaluation ran.
     assert "gt_x" in kf.dtype.names
     summary = json.loads((out / "evaluation" / "summary.json").read_text())
