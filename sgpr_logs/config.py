@@ -47,9 +47,11 @@ class DetectConfig:
     # Geometric verification of candidates (relative pose from the two graphs).
     geometry_check: bool = True
     geometry_mode: str = "2d"
-    geometry_min_inliers: int = 10
+    geometry_min_inliers: int = 8
     geometry_min_inlier_ratio: float = 0.3  # of the smaller graph's nodes
-    geometry_max_offset_m: float | None = 3.0  # planar offset of the match; None: any
+    # Planar offset of the match: the 3 m revisit radius less 0.25 m for the error of the estimate
+    # (at most 0.11 m on the validation log, seed 2500); None: any offset.
+    geometry_max_offset_m: float | None = 2.75
     geometry_inlier_m: float = 1.0
     geometry_iterations: int = 1000
     seed: int = 0
