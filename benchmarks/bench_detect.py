@@ -25,8 +25,9 @@ CRUISE_MPS = 9.0
 CHILD = r"""
 import json, resource, sys, time
 from sgpr_logs.pipeline import run_detection
+opts = json.loads(sys.argv[3])
 t0 = time.perf_counter()
-res = run_detection(sys.argv[1], output_dir=sys.argv[2])
+res = run_detection(sys.argv[1], output_dir=sys.argv[2], **opts)
 wall = time.perf_counter() - t0
 print(json.dumps({"summary": res.summary, "wall_s": wall,
                   "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
@@ -83,7 +84,7 @@ def truncate(src: Path, dst: Path, seconds: float) -> None:
         w.start(profile="ros2", library="bench_detect")
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
-        for schema, channel, msg in reader.iter_messages(end_time=end):
+        for schema, channel, msg in reader.iter_messages(ending_before=end):
             if channel.id not in channels:
                 if schema.id not in schemas:
                     schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
@@ -101,11 +102,26 @@ def truncate(src: Path, dst: Path, seconds: float) -> None:
     tmp.rename(dst)
 
 
-def run_child(log: Path, out: Path) -> dict:
+def run_child(log: Path, out: Path, opts: dict) -> dict:
     proc = subprocess.run(
-        [sys.executable, "-c", CHILD, str(log), str(out)], check=True, capture_output=True, text=True
+        [sys.executable, "-c", CHILD, str(log), str(out), json.dumps(opts)], capture_output=True, text=True
     )
+    if proc.returncode != 0:
+        sys.exit(f"detect failed on {log}:\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def default_weights() -> str | None:
+    """The shipped model when it exists, else the authors' weights beside the repository."""
+    from sgpr_logs.errors import SgprError
+    from sgpr_logs.model.weights import load_weights
+
+    try:
+        load_weights(None)
+        return None
+    except SgprError:
+        authors = REPO.parent / "shared" / "data" / "sgpr_reference" / "model.pth"
+        return str(authors) if authors.is_file() else None
 
 
 def main() -> None:
@@ -114,9 +130,11 @@ def main() -> None:
     ap.add_argument(
         "--lengths",
         default=None,
-        help="seconds of drive to run, comma separated (default: half and all of --minutes)",
+        help="seconds of drive to run, comma separated (default: half and all of the drive)",
     )
     ap.add_argument("--simulate-only", action="store_true")
+    ap.add_argument("--weights", default=None, help="model weights (default: shipped, else the authors')")
+    ap.add_argument("--keyframe-distance", type=float, default=None, help="keyframe spacing (default 1 m)")
     args = ap.parse_args()
     full = SCRATCH / f"drive_seed{SEED}_{args.minutes:g}min.mcap"
     if not full.is_file():
@@ -125,17 +143,17 @@ def main() -> None:
     print(f"drive: {full.relative_to(REPO)} ({span:.1f} s, {full.stat().st_size / 1e9:.2f} GB)")
     if args.simulate_only:
         return
-    lengths = (
-        [float(v) for v in args.lengths.split(",")]
-        if args.lengths
-        else [args.minutes * 30.0, args.minutes * 60.0]
-    )
+    lengths = [float(v) for v in args.lengths.split(",")] if args.lengths else [span / 2, span]
+    opts: dict = {"weights": args.weights or default_weights()}
+    if args.keyframe_distance:
+        opts["keyframe_distance_m"] = args.keyframe_distance
+    print(f"options: {opts}")
     rows = []
     for seconds in lengths:
-        log = full if seconds >= span else SCRATCH / f"{full.stem}_first{seconds:g}s.mcap"
+        log = full if seconds >= span else SCRATCH / f"{full.stem}_first{seconds:.0f}s.mcap"
         if not log.is_file():
             truncate(full, log, seconds)
-        r = run_child(log, SCRATCH / f"out_{log.stem}")
+        r = run_child(log, SCRATCH / f"out_{log.stem}", opts)
         s = r["summary"]
         rows.append((seconds, s, r))
         print(
