@@ -285,10 +285,15 @@ def _collect_keyframes(
     kfs = Keyframes()
     pending: list[Any] = []
 
+    import inspect
+
+    # One network batch per flush: larger batches embed about twice as fast as the default 64.
+    batch_kw = {"batch": EMBED_BATCH} if "batch" in inspect.signature(model.embed_graphs).parameters else {}
+
     def flush() -> None:
         if pending:
             with timer("embed"):
-                kfs.embeddings.append(np.asarray(model.embed_graphs(pending), dtype=np.float32))
+                kfs.embeddings.append(np.asarray(model.embed_graphs(pending, **batch_kw), dtype=np.float32))
             pending.clear()
 
     # Graphs are built on `workers` threads (numpy / scipy release the GIL) while this thread reads;
