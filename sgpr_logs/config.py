@@ -53,7 +53,10 @@ class DetectConfig:
     # (at most 0.11 m on the validation log, seed 2500); None: any offset.
     geometry_max_offset_m: float | None = 2.75
     geometry_inlier_m: float = 1.0
-    geometry_iterations: int = 1000
+    geometry_iterations: int = 200
+    # Retrieval then verification: SG-PR's best `verify_top_k` matches per query are checked and
+    # re-ranked by the check (0: check only the `top_k` above the threshold, no re-ranking).
+    verify_top_k: int = 10
     seed: int = 0
     # Outputs.
     with_input: bool = False
@@ -110,6 +113,7 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
         "geometry_min_inlier_ratio": (int, float),
         "geometry_inlier_m": (int, float),
         "geometry_iterations": (int,),
+        "verify_top_k": (int,),
         "seed": (int,),
         "with_input": (bool,),
         "write_mcap": (bool,),
@@ -150,6 +154,7 @@ def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
             )
     _check(0.0 <= cfg.threshold <= 1.0, "threshold", f"must lie in [0, 1], got {cfg.threshold}", path)
     _check(cfg.top_k >= 1, "top_k", f"must be at least 1, got {cfg.top_k}", path)
+    _check(cfg.verify_top_k >= 0, "verify_top_k", f"must be at least 0, got {cfg.verify_top_k}", path)
     for name in ("time_window_s", "distance_window_m", "nms_radius_m", "pair_time_gap_s"):
         _check(getattr(cfg, name) >= 0, name, f"must not be negative, got {getattr(cfg, name)}", path)
     for name in ("geometry_inlier_m", "revisit_radius_m", "negative_radius_m"):

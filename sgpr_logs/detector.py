@@ -73,6 +73,11 @@ class Matches:
             *(np.concatenate([getattr(p, f) for p in parts]) for f in ("query", "match", "score", "rank"))
         )
 
+    def take(self, idx: np.ndarray, rank: np.ndarray | None = None) -> Matches:
+        """The rows `idx`, keeping their ranks unless new ones are given."""
+        rank = self.rank[idx] if rank is None else np.asarray(rank, dtype=np.int64)
+        return Matches(self.query[idx], self.match[idx], self.score[idx], rank)
+
     def best_per_query(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(n,) best match index (-1 where none is eligible) and its score (nan where none)."""
         best = np.full(n, -1, dtype=np.int64)
@@ -186,13 +191,49 @@ class CandidateTable:
         return len(self.query)
 
 
-def select_candidates(matches: Matches, threshold: float, all_queries: bool) -> Matches:
-    """Rows to report: every top-k match at or above the threshold, plus with `all_queries` each
-    query's best match even below it."""
+def candidate_rows(matches: Matches, threshold: float, all_queries: bool) -> np.ndarray:
+    """Indices of the rows to report, in output order (query, then rank): every top-k match at or
+    above the threshold, plus with `all_queries` each query's best match even below it."""
     above = matches.score >= threshold
-    keep = above | ((matches.rank == 0) & all_queries)
-    order = np.lexsort((matches.rank[keep], matches.query[keep]))
-    return Matches(*(getattr(matches, f)[keep][order] for f in ("query", "match", "score", "rank")))
+    keep = np.flatnonzero(above | ((matches.rank == 0) & all_queries))
+    return keep[np.lexsort((matches.rank[keep], matches.query[keep]))]
+
+
+def select_candidates(matches: Matches, threshold: float, all_queries: bool) -> Matches:
+    """The rows of `candidate_rows` as Matches."""
+    return matches.take(candidate_rows(matches, threshold, all_queries))
+
+
+def rerank_by_geometry(
+    matches: Matches, ok: np.ndarray, inliers: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of each query's `k` best shortlisted matches after the geometric check, best first,
+    and their new ranks (for `Matches.take`).
+
+    SG-PR ranks places only moderately well (its best match is often a near-miss a few metres
+    off, or a look-alike street), while the node layout of a true revisit agrees under one rigid
+    motion: so the shortlist is re-ordered by verification first (passed, then more inlier nodes),
+    SG-PR score second.
+    """
+    ok = np.asarray(ok, dtype=bool)
+    key = np.where(ok, np.asarray(inliers, dtype=np.int64), -1)
+    order = np.lexsort((matches.match, -matches.score.astype(np.float64), -key, ~ok, matches.query))
+    q = matches.query[order]
+    if len(q) == 0:
+        return order, np.zeros(0, dtype=np.int64)
+    start = np.r_[0, np.flatnonzero(np.diff(q)) + 1]
+    rank = np.arange(len(q)) - np.repeat(start, np.diff(np.r_[start, len(q)]))
+    keep = rank < k
+    return order[keep], rank[keep]
+
+
+def verified_confidence(score: np.ndarray, ok: np.ndarray, inliers: np.ndarray) -> np.ndarray:
+    """One number per match that orders loops after verification: inliers + score (so more
+    agreeing nodes first, SG-PR breaking ties) when the check passed, score - 1 (below every
+    verified match) when it did not. The per-query precision-recall curve of a verified run is
+    drawn over this."""
+    score = np.asarray(score, dtype=np.float64)
+    return np.where(np.asarray(ok, dtype=bool), np.asarray(inliers, dtype=np.float64) + score, score - 1.0)
 
 
 def decide(

@@ -300,8 +300,13 @@ def evaluate(
     candidates: pd.DataFrame | None = None,
     threshold: float | None = None,
     cover_m: float = 5.0,
+    verified: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> EvaluationReport:
-    """Both protocols (the pair one when its accumulator was fed) and the accepted loops' quality."""
+    """Both protocols (the pair one when its accumulator was fed) and the accepted loops' quality.
+
+    `verified` is each query's best match after the geometric check and its confidence
+    (`detector.verified_confidence`): the per-query protocol again, as the detector outputs loops.
+    """
     gt_xy = np.asarray(gt_poses)[:, :3, 3]
     ret = retrieval_protocol(best_match, best_score, gt_xy, stamps_ns, travelled_m, window)
     summary: dict = {"keyframes": len(stamps_ns), "window": window.__dict__.copy()}
@@ -321,6 +326,17 @@ def evaluate(
         }
     summary["retrieval"] = r
     frames = [ret.curve.frame("retrieval")]
+    if verified is not None:
+        vb, vc = verified
+        ver = retrieval_protocol(vb, vc, gt_xy, stamps_ns, travelled_m, window)
+        v = ver.curve.metrics()
+        correct_share = float(ver.correct[ver.revisit].mean()) if ver.revisit.any() else None
+        v.update(
+            best_match_correct_on_revisits=correct_share,
+            confidence="inlier nodes + SG-PR score of the best verified match; SG-PR score - 1 if none",
+        )
+        summary["retrieval_verified"] = v
+        frames.append(ver.curve.frame("retrieval_verified"))
     if pairs is not None:
         pc = pairs.curve()
         p = pc.metrics()
@@ -346,6 +362,12 @@ def evaluate(
         summary["accepted"] = acc
         loops = AcceptedLoops(q, m, true, missed)
     return EvaluationReport(summary, pd.concat(frames, ignore_index=True), ret, gt_xy[:, :2], loops)
+
+
+def headline_f1(summary: dict) -> float | None:
+    """The per-query F1-max of what the detector outputs: after the geometric check when it ran."""
+    block = summary.get("retrieval_verified") or summary.get("retrieval") or {}
+    return block.get("f1_max")
 
 
 def _pyplot():

@@ -29,13 +29,16 @@ from sgpr_logs.config import DetectConfig, field_names, load_config
 from sgpr_logs.detector import (
     STATUS_ACCEPTED,
     Matches,
+    candidate_rows,
     decide,
     eligible_mask,
     iter_blocks,
     merge_top_k,
+    rerank_by_geometry,
     select_candidates,
     top_k_block,
     travelled_distance,
+    verified_confidence,
 )
 from sgpr_logs.errors import ConfigError, LabelError, PoseError, SgprError
 from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, KEYFRAME_COLUMNS
@@ -439,9 +442,12 @@ def _search(
     cfg: DetectConfig,
     pairs=None,
     progress: Progress | None = None,
+    k: int | None = None,
 ) -> Matches:
-    """Top-k per query over all blocks; feeds the pair-protocol accumulator on the way."""
+    """Top-k (default `cfg.top_k`) per query over all blocks; feeds the pair-protocol accumulator
+    on the way."""
     progress = progress or NoProgress()
+    k = cfg.top_k if k is None else k
     gap = cfg.time_window_s if pairs is None else min(cfg.time_window_s, cfg.pair_time_gap_s)
     parts: list[Matches] = []
     row_parts: list[Matches] = []
@@ -449,22 +455,23 @@ def _search(
     progress.start("score", len(E))
     for rows, cols, S in score_blocks(model, E, stamps, gap, cfg.block_size, cfg.score_order):
         if rows[0] != current and row_parts:
-            parts.append(merge_top_k(row_parts, cfg.top_k))
+            parts.append(merge_top_k(row_parts, k))
             row_parts = []
         if rows[0] != current:
             progress.advance("score", len(rows))
             current = int(rows[0])
         mask = eligible_mask(rows, cols, stamps, travelled, cfg.time_window_s, cfg.distance_window_m)
-        row_parts.append(top_k_block(rows, cols, S, mask, cfg.top_k))
+        row_parts.append(top_k_block(rows, cols, S, mask, k))
         if pairs is not None:
             pairs.add_block(rows, cols, S)
     if row_parts:
-        parts.append(merge_top_k(row_parts, cfg.top_k))
+        parts.append(merge_top_k(row_parts, k))
     progress.finish("score")
     return Matches.concat(parts)
 
 
-def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progress):
+def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progress, every_row: bool = False):
+    """Geometric check of the rows above the threshold (`every_row`: of all rows)."""
     from sgpr_logs.geometry_check import estimate_relative_pose
 
     n = len(rows.query)
@@ -472,7 +479,7 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
     pose = np.full((n, 7), np.nan)
     inliers = np.full(n, -1, dtype=np.int64)
     residual = np.full(n, np.nan)
-    todo = np.flatnonzero(rows.score >= cfg.threshold)
+    todo = np.arange(n) if every_row else np.flatnonzero(rows.score >= cfg.threshold)
     if not cfg.geometry_check:
         return None, pose, inliers, residual
     from scipy.spatial.transform import Rotation
@@ -559,7 +566,7 @@ def run_detection(
 ) -> DetectionResult:
     """The whole run; `detect` returns only its candidate table."""
     from sgpr_logs.config import dump_config
-    from sgpr_logs.evaluation import PairAccumulator, Window, evaluate
+    from sgpr_logs.evaluation import PairAccumulator, Window, evaluate, headline_f1
 
     path = Path(path)
     cfg = resolve_config(config, overrides)
@@ -598,11 +605,31 @@ def run_detection(
         )
     pairs = PairAccumulator(gt[:, :3, 3], stamps, window) if gt is not None else None
 
+    # Retrieval then verification: SG-PR shortlists `verify_top_k` places per query, the geometric
+    # check re-ranks them (see detector.rerank_by_geometry), the best `top_k` are candidates.
+    verify = cfg.geometry_check and cfg.verify_top_k > 0
     with timer("score"):
-        matches = _search(model, E, stamps, travelled, cfg, pairs, progress)
-        rows = select_candidates(matches, cfg.threshold, cfg.all_queries)
+        k = max(cfg.top_k, cfg.verify_top_k) if verify else cfg.top_k
+        matches = _search(model, E, stamps, travelled, cfg, pairs, progress, k=k)
+    sgpr_best = matches.best_per_query(n)
+    verified_best = None
     with timer("geometry"):
-        ok, pose, inliers, residual = _geometry(rows, kfs, cfg, progress)
+        if verify:
+            geo = _geometry(matches, kfs, cfg, progress, every_row=True)
+            idx, rank = rerank_by_geometry(matches, geo[0], geo[2], cfg.top_k)
+            ranked = matches.take(idx, rank)
+            ok_r, pose_r, inliers_r, residual_r = (a[idx] for a in geo)
+            best_v, _ = ranked.best_per_query(n)
+            conf = np.full(n, np.nan)
+            top = ranked.rank == 0
+            conf[ranked.query[top]] = verified_confidence(ranked.score, ok_r, inliers_r)[top]
+            verified_best = (best_v, conf)
+            sel = candidate_rows(ranked, cfg.threshold, cfg.all_queries)
+            rows = ranked.take(sel)
+            ok, pose, inliers, residual = ok_r[sel], pose_r[sel], inliers_r[sel], residual_r[sel]
+        else:
+            rows = select_candidates(matches, cfg.threshold, cfg.all_queries)
+            ok, pose, inliers, residual = _geometry(rows, kfs, cfg, progress)
         table = decide(rows, cfg.threshold, travelled, cfg.nms_radius_m, ok)
     candidates = _candidate_frame(table, stamps, pose, inliers, residual)
     keyframes = kfs.frame()
@@ -611,7 +638,7 @@ def run_detection(
     report = None
     if gt is not None:
         with timer("evaluate"):
-            best, best_score = matches.best_per_query(n)
+            best, best_score = sgpr_best
             report = evaluate(
                 best,
                 best_score,
@@ -623,6 +650,7 @@ def run_detection(
                 candidates=candidates,
                 threshold=cfg.threshold,
                 cover_m=max(cfg.nms_radius_m, 1.0),
+                verified=verified_best,
             )
             evaluation = report.summary
 
@@ -656,7 +684,7 @@ def run_detection(
         "candidates": len(candidates),
         "accepted": int(candidates["accepted"].sum()),
         "seconds": {k: round(v, 3) for k, v in timer.seconds.items()},
-        "f1_max": None if evaluation is None else evaluation["retrieval"]["f1_max"],
+        "f1_max": None if evaluation is None else headline_f1(evaluation),
         "log_duration_s": float((stamps[-1] - stamps[0]) * 1e-9) if n else 0.0,
     }
     if write:

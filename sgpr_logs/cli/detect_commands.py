@@ -82,12 +82,15 @@ def _summary_table(summary: dict, evaluation: dict | None):
     if summary.get("log_duration_s") and total > 0:
         table.add_row("speed", f"{summary['log_duration_s'] / total:.1f}x real time")
     if evaluation is not None:
-        r = evaluation["retrieval"]
-        table.add_row(
-            "F1-max (per query)",
-            f"{r['f1_max']:.3f}  (P {r['precision_at_f1_max']:.3f}, "
-            f"R {r['recall_at_f1_max']:.3f}, thr {r['threshold_at_f1_max']:.4f})",
-        )
+        for key, name in (("retrieval_verified", "F1-max (per query)"), ("retrieval", "F1-max (SG-PR only)")):
+            r = evaluation.get(key)
+            if not r or r.get("f1_max") is None:
+                continue
+            table.add_row(
+                name,
+                f"{r['f1_max']:.3f}  (P {r['precision_at_f1_max']:.3f}, "
+                f"R {r['recall_at_f1_max']:.3f}, thr {r['threshold_at_f1_max']:.4f})",
+            )
         if "pair" in evaluation:
             table.add_row("F1-max (pairs)", f"{evaluation['pair']['f1_max']:.3f}")
         acc = evaluation.get("accepted", {})
