@@ -92,7 +92,7 @@ def estimate_relative_pose(
     *,
     mode: str = "2d",
     inlier_m: float = 1.0,
-    iterations: int = 300,
+    iterations: int = 200,
     min_inliers: int = 6,
     min_inlier_ratio: float = 0.0,
     max_offset_m: float | None = None,
