@@ -120,17 +120,27 @@ class Window:
 
 
 def revisits(
-    gt_xy: np.ndarray, stamps_ns: np.ndarray, travelled_m: np.ndarray, window: Window, block: int = 1024
+    gt_xy: np.ndarray,
+    stamps_ns: np.ndarray,
+    travelled_m: np.ndarray,
+    window: Window,
+    block: int = 512,
+    col_block: int = 2048,
 ) -> np.ndarray:
-    """(N,) bool: an earlier keyframe outside the exclusion window lies within the revisit radius."""
+    """(N,) bool: an earlier keyframe outside the exclusion window lies within the revisit radius.
+
+    In blocks of rows and columns, so memory stays the same however long the drive."""
     n = len(stamps_ns)
     out = np.zeros(n, dtype=bool)
     for q0, q1 in iter_blocks(n, block):
-        rows, cols = np.arange(q0, q1), np.arange(q1)
-        ok = eligible_mask(rows, cols, stamps_ns, travelled_m, window.time_window_s, window.distance_window_m)
-        out[q0:q1] = np.any(
-            ok & (planar_distances(gt_xy[rows], gt_xy[cols]) <= window.revisit_radius_m), axis=1
-        )
+        rows = np.arange(q0, q1)
+        for c0 in range(0, q1, col_block):
+            cols = np.arange(c0, min(q1, c0 + col_block))
+            ok = eligible_mask(
+                rows, cols, stamps_ns, travelled_m, window.time_window_s, window.distance_window_m
+            )
+            near = planar_distances(gt_xy[rows], gt_xy[cols]) <= window.revisit_radius_m
+            out[q0:q1] |= np.any(ok & near, axis=1)
     return out
 
 
@@ -354,8 +364,10 @@ def evaluate(
         s = np.asarray(travelled_m, dtype=np.float64)
         covered = np.zeros(len(s), dtype=bool)
         if true.any():
-            near = np.abs(s[:, None] - s[q[true]][None, :]) <= cover_m
-            covered = near.any(axis=1)
+            at = np.sort(s[q[true]])
+            j = np.clip(np.searchsorted(at, s), 1, len(at) - 1) if len(at) > 1 else np.zeros(len(s), int)
+            nearest = np.minimum(np.abs(at[j] - s), np.abs(at[np.maximum(j - 1, 0)] - s))
+            covered = nearest <= cover_m
         missed = ret.revisit & ~covered
         acc["revisits_covered"] = float(1.0 - missed.sum() / ret.revisit.sum()) if ret.revisit.any() else None
         acc["cover_m"] = cover_m

@@ -413,7 +413,7 @@ def _role(the_log, name: str) -> str | None:
         return None
 
 
-COL_BLOCK = 8192  # database columns per scored block: memory per block stays fixed as drives grow
+COL_BLOCK = 2048  # database columns per scored block: memory per block stays fixed as drives grow
 
 
 def score_blocks(
