@@ -97,6 +97,8 @@ def test_offset_and_inlier_ratio_rules() -> None:
     # 8 of 40 nodes agree: enough by count, too few by share.
     cm = cls.copy()
     cm[8:] = (cm[8:] + 1) % 12
-    few = estimate_relative_pose(G(cls, xq), G(cm, xm), min_inliers=6)
+    few = estimate_relative_pose(G(cls, xq), G(cm, xm), min_inliers=6, iterations=2000)
     assert few.ok and few.inliers == 8
-    assert not estimate_relative_pose(G(cls, xq), G(cm, xm), min_inliers=6, min_inlier_ratio=0.3).ok
+    assert not estimate_relative_pose(
+        G(cls, xq), G(cm, xm), min_inliers=6, min_inlier_ratio=0.3, iterations=2000
+    ).ok
