@@ -53,10 +53,14 @@ class DetectConfig:
     # (at most 0.11 m on the validation log, seed 2500); None: any offset.
     geometry_max_offset_m: float | None = 2.75
     geometry_inlier_m: float = 1.0
-    geometry_iterations: int = 200
+    # RANSAC hypotheses per pair; 100 loses almost nothing against 300 (held-out log 3000,
+    # verified F1-max 0.942 against 0.946) at a third of the cost, which matters with 20 per query.
+    geometry_iterations: int = 100
     # Retrieval then verification: SG-PR's best `verify_top_k` matches per query are checked and
     # re-ranked by the check (0: check only the `top_k` above the threshold, no re-ranking).
-    verify_top_k: int = 10
+    # 20 rather than 10: held-out log 3000 verified F1-max 0.942 against 0.896, with
+    # `--label-noise 0.15` 0.860 against 0.775 (SG-PR puts the right place lower than 10th often).
+    verify_top_k: int = 20
     seed: int = 0
     # Outputs.
     with_input: bool = False
