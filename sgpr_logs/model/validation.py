@@ -14,18 +14,13 @@ from sgpr_logs.model.keyframe_sets import KeyframeSet
 
 
 def _f1_max(scores: np.ndarray, hits: np.ndarray, n_relevant: int) -> tuple[float, float]:
-    """F1-max and its threshold over predictions sorted by score (ties decided together)."""
+    """F1-max and its threshold, from the same curve the detector's evaluation draws."""
+    from sgpr_logs.evaluation import curve_from_predictions
+
     if n_relevant == 0 or len(scores) == 0:
         return 0.0, float("nan")
-    order = np.argsort(-scores, kind="stable")
-    s, h = scores[order], hits[order].astype(np.float64)
-    tp = np.cumsum(h)
-    n = np.arange(1, len(s) + 1)
-    last = np.r_[s[1:] != s[:-1], True]  # a threshold keeps every prediction with an equal score
-    precision, recall = tp[last] / n[last], tp[last] / n_relevant
-    f1 = np.where(precision + recall > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
-    best = int(np.argmax(f1))
-    return float(f1[best]), float(s[last][best])
+    m = curve_from_predictions(scores, hits, n_relevant).metrics()
+    return float(m["f1_max"]), float(m["threshold_at_f1_max"])
 
 
 def eligible(stamps_ns: np.ndarray, time_gap_s: float) -> np.ndarray:
