@@ -622,7 +622,7 @@ def run_detection(
             best_v, _ = ranked.best_per_query(n)
             conf = np.full(n, np.nan)
             top = ranked.rank == 0
-            conf[ranked.query[top]] = verified_confidence(ranked.score, ok_r, inliers_r)[top]
+            conf[ranked.query[top]] = verified_confidence(ranked.score[top], ok_r[top], inliers_r[top])
             verified_best = (best_v, conf)
             sel = candidate_rows(ranked, cfg.threshold, cfg.all_queries)
             rows = ranked.take(sel)
