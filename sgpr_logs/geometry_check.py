@@ -190,3 +190,264 @@ def estimate_relative_pose(
     if max_offset_m is not None:
         ok = ok and float(np.hypot(T2[0, 3], T2[1, 3])) <= max_offset_m
     return RelativePose(ok, T, n_in, residual)
+
+
+def _exclusive_cumsum(n: np.ndarray) -> np.ndarray:
+    out = np.zeros(len(n), dtype=np.int64)
+    np.cumsum(n[:-1], out=out[1:])
+    return out
+
+
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Concatenated `arange(s, s + n)` for each (s, n)."""
+    total = int(lengths.sum())
+    return np.repeat(starts - _exclusive_cumsum(lengths), lengths) + np.arange(total)
+
+
+def _segment_argmin(d: np.ndarray, seg_off: np.ndarray, seg_len: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per contiguous segment the smallest value and the first position holding it (argmin's tie rule)."""
+    low = np.minimum.reduceat(d, seg_off)
+    at = np.where(d == np.repeat(low, seg_len), np.arange(len(d)), len(d))
+    return low, np.minimum.reduceat(at, seg_off)
+
+
+def estimate_relative_poses(
+    query_graph,
+    match_graphs,
+    seeds,
+    *,
+    mode: str = "2d",
+    inlier_m: float = 1.0,
+    iterations: int = 200,
+    min_inliers: int = 6,
+    min_inlier_ratio: float = 0.0,
+    max_offset_m: float | None = None,
+) -> list[RelativePose]:
+    """`estimate_relative_pose` of one query against many matches, `seeds[p]` for `match_graphs[p]`.
+
+    Same draws per pair as the single-pair check (each pair's own generator), so a pair's result
+    does not depend on the batch; but the hypotheses of all pairs are scored in a few array passes
+    over the same-class correspondences only, and the refinement is a closed-form 2D Kabsch over
+    all pairs at once. Small graphs make the single-pair check pay numpy's per-call cost, not
+    arithmetic. 3D mode runs the single-pair check per match.
+    """
+    seeds = list(seeds)
+    if len(seeds) != len(match_graphs):
+        raise ValueError(f"{len(match_graphs)} match graphs but {len(seeds)} seeds")
+    opts = dict(
+        mode=mode,
+        inlier_m=inlier_m,
+        iterations=iterations,
+        min_inliers=min_inliers,
+        min_inlier_ratio=min_inlier_ratio,
+        max_offset_m=max_offset_m,
+    )
+    if mode != "2d":
+        pairs = zip(match_graphs, seeds, strict=True)
+        return [estimate_relative_pose(query_graph, g, seed=s, **opts) for g, s in pairs]
+    out = [RelativePose.failed()] * len(match_graphs)
+    if not match_graphs:
+        return out
+    need = 2
+    cq = np.asarray(query_graph.classes, dtype=np.int64).reshape(-1)
+    gq = _gravity(query_graph)
+    xq = np.asarray(query_graph.centroids, dtype=np.float64).reshape(-1, 3) @ gq.T
+    cms = [np.asarray(g.classes, dtype=np.int64).reshape(-1) for g in match_graphs]
+    gms = [_gravity(g) for g in match_graphs]
+    xm = np.concatenate(
+        [
+            np.asarray(g.centroids, dtype=np.float64).reshape(-1, 3) @ r.T
+            for g, r in zip(match_graphs, gms, strict=True)
+        ]
+    )
+    P, kq = len(match_graphs), len(cq)
+    km = np.array([len(c) for c in cms], dtype=np.int64)
+    pq, pm = xq[:, :2], xm[:, :2]
+
+    # Same-class correspondences of every pair, grouped by (pair, query node), match nodes ascending:
+    # the class groups the single-pair check draws from, and the candidates of its nearest search.
+    codes, inv = np.unique(np.concatenate([cq, *cms]), return_inverse=True)
+    nc = len(codes)
+    code_q, code_m = inv[:kq], inv[kq:]
+    key_m = np.repeat(np.arange(P), km) * nc + code_m
+    order_m = np.argsort(key_m, kind="stable")  # global match rows by (pair, class, row)
+    per_key = np.bincount(key_m, minlength=P * nc)
+    key_start = _exclusive_cumsum(per_key)
+    key_q = (np.arange(P)[:, None] * nc + code_q[None, :]).reshape(-1)  # (pair, query node)
+    n_pi = per_key[key_q]
+    cand = n_pi > 0
+    n_cand = cand.reshape(P, kq).sum(axis=1)
+    seg_pair = np.repeat(np.arange(P), kq)[cand]
+    seg_i = np.tile(np.arange(kq), P)[cand]
+    seg_len = n_pi[cand]
+    seg_off = _exclusive_cumsum(seg_len)  # segment -> first correspondence
+    seg_base = _exclusive_cumsum(n_cand)  # pair -> first segment
+    corr_m = order_m[_ranges(key_start[key_q[cand]], seg_len)]  # global match row
+    corr_seg = np.repeat(np.arange(len(seg_len)), seg_len)
+    corr_i = seg_i[corr_seg]
+    corr_pair = seg_pair[corr_seg]
+    n_corr = np.bincount(corr_pair, minlength=P)
+    corr_base = _exclusive_cumsum(n_corr)
+
+    # Per-pair draws, exactly as the single-pair check makes them.
+    valid = np.flatnonzero((n_cand >= max(need, min_inliers)) & (km >= need))
+    if len(valid) == 0:
+        return out
+    n_draw = iterations * 4
+    draws = np.empty((len(valid), n_draw, need), dtype=np.int64)
+    u = np.empty((len(valid), n_draw, need))
+    for v, p in enumerate(valid):
+        rng = np.random.default_rng(seeds[p])
+        draws[v] = rng.integers(0, n_cand[p], size=(n_draw, need))
+        u[v] = rng.random((n_draw, need))
+    seg = seg_base[valid][:, None, None] + draws  # (V, n_draw, need) segment of each drawn query node
+    iq = seg_i[seg]
+    jm = corr_m[seg_off[seg] + np.floor(u * seg_len[seg]).astype(np.int64)]
+    good = iq[..., 0] != iq[..., 1]
+    dq = np.linalg.norm(pq[iq[..., 0]] - pq[iq[..., 1]], axis=-1)
+    dm = np.linalg.norm(pm[jm[..., 0]] - pm[jm[..., 1]], axis=-1)
+    good &= (np.abs(dq - dm) < inlier_m) & (dq > 2.0 * inlier_m)
+    good &= np.cumsum(good, axis=1) <= iterations  # the first `iterations` survivors
+    hv, hd = np.nonzero(good)  # pair-major, draw order within a pair
+    n_hyp = np.bincount(hv, minlength=len(valid))
+    keep = n_hyp > 0
+    valid, n_hyp = valid[keep], n_hyp[keep]
+    if len(valid) == 0:
+        return out
+    iq, jm = iq[hv, hd], jm[hv, hd]
+    rot, t = _hypotheses_2d(pq, pm, iq, jm)
+    c, s = rot[:, 0, 0], rot[:, 1, 0]
+
+    # |q - R m - t|^2 for every (hypothesis, correspondence of its pair) as one product per pair:
+    # expanded into per-correspondence features times per-hypothesis coefficients.
+    qx, qy = pq[corr_i, 0], pq[corr_i, 1]
+    mx, my = pm[corr_m, 0], pm[corr_m, 1]
+    feat = np.stack(
+        [
+            qx * qx + qy * qy + mx * mx + my * my,
+            np.ones_like(qx),
+            qx * mx + qy * my,
+            qy * mx - qx * my,
+            qx,
+            qy,
+            mx,
+            my,
+        ],
+        axis=1,
+    )
+    tx, ty = t[:, 0], t[:, 1]
+    coef = np.stack(
+        [
+            np.ones_like(c),
+            tx * tx + ty * ty,
+            -2 * c,
+            -2 * s,
+            -2 * tx,
+            -2 * ty,
+            2 * (c * tx + s * ty),
+            2 * (c * ty - s * tx),
+        ],
+        axis=1,
+    )
+    sizes = n_hyp * n_corr[valid]
+    block = _exclusive_cumsum(sizes)
+    d2 = np.empty(int(sizes.sum()))
+    starts = []
+    h0 = 0
+    for p, h, b in zip(valid, n_hyp, block, strict=True):
+        a, n = corr_base[p], n_corr[p]
+        np.matmul(coef[h0 : h0 + h], feat[a : a + n].T, out=d2[b : b + h * n].reshape(h, n))
+        local = seg_off[seg_base[p] : seg_base[p] + n_cand[p]] - a
+        starts.append((b + n * np.arange(h)[:, None] + local[None, :]).reshape(-1))
+        h0 += h
+    near2 = np.maximum(np.minimum.reduceat(d2, np.concatenate(starts)), 0.0)  # per (hyp, query node)
+    inl = near2 < inlier_m * inlier_m
+    hyp_off = _exclusive_cumsum(np.repeat(n_cand[valid], n_hyp))
+    counts = np.add.reduceat(inl, hyp_off, dtype=np.int64)
+    cost = np.add.reduceat(np.where(inl, near2, 0.0), hyp_off)
+    # Most inliers; ties broken by the smaller squared error, then by draw order.
+    hyp_pair = np.repeat(np.arange(len(valid)), n_hyp)
+    order = np.lexsort((np.arange(len(counts)), cost, -counts, hyp_pair))
+    best = order[_exclusive_cumsum(n_hyp)]
+    c, s, tx, ty = c[best], s[best], tx[best], ty[best]
+
+    # Refine all pairs together: re-associate, closed-form 2D Kabsch on the inliers, three times.
+    V = len(valid)
+    slot = np.full(P, -1)
+    slot[valid] = np.arange(V)
+    segs = _ranges(seg_base[valid], n_cand[valid])  # segments of the refined pairs
+    s_len, s_off = seg_len[segs], seg_off[segs]
+    corr = _ranges(s_off, s_len)
+    sub_off = _exclusive_cumsum(s_len)
+    cv = slot[corr_pair[corr]]
+    sv = slot[seg_pair[segs]]
+    cqx, cqy, cmx, cmy = qx[corr], qy[corr], mx[corr], my[corr]
+    active = np.ones(V, dtype=bool)
+    have = np.zeros(V, dtype=bool)
+    sel_seg = np.zeros(len(segs), dtype=bool)
+    sel_m = np.zeros(len(segs), dtype=np.int64)
+    for _ in range(3):
+        ex = cqx - (cmx * c[cv] - cmy * s[cv] + tx[cv])
+        ey = cqy - (cmx * s[cv] + cmy * c[cv] + ty[cv])
+        near, at = _segment_argmin(np.sqrt(ex * ex + ey * ey), sub_off, s_len)
+        inl = near < inlier_m
+        n_in = np.bincount(sv[inl], minlength=V)
+        active &= n_in >= need
+        if not active.any():
+            break
+        upd = active[sv]
+        sel_seg[upd] = inl[upd]
+        sel_m[upd] = corr_m[corr[at[upd]]]
+        have |= active
+        use = sel_seg & upd
+        w = sv[use]
+        src = pm[sel_m[use]]
+        dst = pq[seg_i[segs[use]]]
+        n = np.bincount(w, minlength=V).astype(np.float64)
+        n[n == 0] = 1.0
+        cs = np.stack([np.bincount(w, src[:, k], V) for k in range(2)], axis=1) / n[:, None]
+        cd = np.stack([np.bincount(w, dst[:, k], V) for k in range(2)], axis=1) / n[:, None]
+        a, b = src - cs[w], dst - cd[w]
+        cross = np.bincount(w, a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], V)
+        dot = np.bincount(w, a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1], V)
+        ang = np.arctan2(cross, dot)
+        nc_, ns_ = np.cos(ang), np.sin(ang)
+        ntx = cd[:, 0] - (nc_ * cs[:, 0] - ns_ * cs[:, 1])
+        nty = cd[:, 1] - (ns_ * cs[:, 0] + nc_ * cs[:, 1])
+        c, s = np.where(active, nc_, c), np.where(active, ns_, s)
+        tx, ty = np.where(active, ntx, tx), np.where(active, nty, ty)
+
+    if not have.any():
+        return out
+    # Height offset (median), residual in 3D, back to the sensor frames.
+    w = sv[sel_seg]
+    qrow, mrow = seg_i[segs[sel_seg]], sel_m[sel_seg]
+    n_in = np.bincount(w, minlength=V)
+    dz = xq[qrow, 2] - xm[mrow, 2]
+    srt = np.lexsort((dz, w))
+    dz_sorted, first = dz[srt], _exclusive_cumsum(n_in)
+    hi = first + n_in // 2
+    lo = np.where(n_in % 2 == 1, hi, hi - 1)
+    lo, hi = np.minimum(lo, len(dz) - 1), np.minimum(hi, len(dz) - 1)
+    tz = np.where(n_in > 0, (dz_sorted[lo] + dz_sorted[hi]) / 2, 0.0)
+    rx = xq[qrow, 0] - (c[w] * xm[mrow, 0] - s[w] * xm[mrow, 1] + tx[w])
+    ry = xq[qrow, 1] - (s[w] * xm[mrow, 0] + c[w] * xm[mrow, 1] + ty[w])
+    rz = xq[qrow, 2] - (xm[mrow, 2] + tz[w])
+    residual = np.sqrt(np.bincount(w, rx * rx + ry * ry + rz * rz, V) / np.maximum(n_in, 1))
+    T2 = np.tile(np.eye(4), (V, 1, 1))
+    T2[:, 0, 0], T2[:, 0, 1], T2[:, 1, 0], T2[:, 1, 1] = c, -s, s, c
+    T2[:, 0, 3], T2[:, 1, 3], T2[:, 2, 3] = tx, ty, tz
+    Gq = np.eye(4)
+    Gq[:3, :3] = gq
+    Gm = np.tile(np.eye(4), (V, 1, 1))
+    Gm[:, :3, :3] = np.stack([gms[p] for p in valid])
+    T = Gq.T @ T2 @ Gm
+    for v, p in enumerate(valid):
+        if not have[v]:
+            continue
+        k = int(n_in[v])
+        ok = k >= min_inliers and k >= min_inlier_ratio * min(kq, int(km[p]))
+        if max_offset_m is not None:
+            ok = ok and float(np.hypot(tx[v], ty[v])) <= max_offset_m
+        out[p] = RelativePose(bool(ok), T[v], k, float(residual[v]))
+    return out
