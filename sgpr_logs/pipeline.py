@@ -471,8 +471,9 @@ def _search(
 
 
 def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progress, every_row: bool = False):
-    """Geometric check of the rows above the threshold (`every_row`: of all rows)."""
-    from sgpr_logs.geometry_check import estimate_relative_pose
+    """Geometric check of the rows above the threshold (`every_row`: of all rows), one batch per
+    query (see geometry_check.estimate_relative_poses); outputs in row order."""
+    from sgpr_logs.geometry_check import estimate_relative_poses
 
     n = len(rows.query)
     ok = np.zeros(n, dtype=bool)
@@ -485,27 +486,32 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
     from scipy.spatial.transform import Rotation
 
     progress.start("geometry", len(todo))
-    for i in todo:
-        q, m = int(rows.query[i]), int(rows.match[i])
-        r = estimate_relative_pose(
+    todo = todo[np.argsort(rows.query[todo], kind="stable")]
+    groups = np.split(todo, np.flatnonzero(np.diff(rows.query[todo])) + 1) if len(todo) else []
+    T = np.full((n, 4, 4), np.nan)
+    for group in groups:
+        q = int(rows.query[group[0]])
+        ms = [int(m) for m in rows.match[group]]
+        checked = estimate_relative_poses(
             kfs.graphs[q],
-            kfs.graphs[m],
+            [kfs.graphs[m] for m in ms],
+            [(cfg.seed, q, m) for m in ms],
             mode=cfg.geometry_mode,
             inlier_m=cfg.geometry_inlier_m,
             iterations=cfg.geometry_iterations,
             min_inliers=cfg.geometry_min_inliers,
             min_inlier_ratio=cfg.geometry_min_inlier_ratio,
             max_offset_m=cfg.geometry_max_offset_m,
-            seed=(cfg.seed, q, m),
         )
-        ok[i] = r.ok
-        inliers[i] = r.inliers
-        if np.isfinite(r.T_query_match).all():
-            quat = Rotation.from_matrix(r.T_query_match[:3, :3]).as_quat()
-            quat = -quat if quat[3] < 0 else quat
-            pose[i] = np.r_[r.T_query_match[:3, 3], quat]
-            residual[i] = r.residual
-        progress.advance("geometry")
+        for i, r in zip(group, checked, strict=True):
+            ok[i], inliers[i], T[i], residual[i] = r.ok, r.inliers, r.T_query_match, r.residual
+        progress.advance("geometry", len(group))
+    posed = np.isfinite(T).all(axis=(1, 2))
+    residual[~posed] = np.nan
+    if posed.any():
+        quat = Rotation.from_matrix(T[posed, :3, :3]).as_quat()
+        quat[quat[:, 3] < 0] *= -1
+        pose[posed] = np.c_[T[posed, :3, 3], quat]
     progress.finish("geometry")
     return ok, pose, inliers, residual
 
