@@ -1,4 +1,5 @@
-"""Relative pose of a match from two graphs: known transforms, outliers, look-alikes, determinism."""
+"""Relative pose of a match from two graphs: known transforms, outliers, look-alikes, determinism,
+and the batched check (one query, many matches) against the single-pair reference."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sgpr_logs.geometry_check import estimate_relative_pose
+from sgpr_logs.geometry_check import RelativePose, estimate_relative_pose, estimate_relative_poses
 
 
 @dataclass(frozen=True)
@@ -102,3 +103,121 @@ def test_offset_and_inlier_ratio_rules() -> None:
     assert not estimate_relative_pose(
         G(cls, xq), G(cm, xm), min_inliers=6, min_inlier_ratio=0.3, iterations=2000
     ).ok
+
+
+def _revisit(xq: np.ndarray, cls: np.ndarray, T: np.ndarray, rng, noise: float, drop: float, extra: int):
+    """The query's nodes seen from a match keyframe at `T` (xq = T xm): noisy, some dropped, some added."""
+    xm = (xq - T[:3, 3]) @ T[:3, :3] + rng.normal(0, noise, xq.shape)
+    keep = rng.random(len(xm)) > drop
+    n_cls = int(cls.max()) + 1 if len(cls) else 12
+    xm = np.r_[xm[keep], np.c_[rng.uniform(-30, 30, (extra, 2)), rng.uniform(-1.5, 3, extra)]]
+    return G(np.r_[cls[keep], rng.integers(0, n_cls, extra)], xm)
+
+
+def _random_graph(rng, n: int, n_classes: int, offset: int = 0) -> G:
+    xyz = np.c_[rng.uniform(-30, 30, (n, 2)), rng.uniform(-1.5, 3, n)]
+    return G(rng.integers(0, n_classes, n) + offset, xyz)
+
+
+def _same(a: RelativePose, b: RelativePose) -> None:
+    assert (a.ok, a.inliers) == (b.ok, b.inliers)
+    if np.isnan(a.T_query_match).all():
+        assert np.isnan(b.T_query_match).all() and np.isnan(b.residual)
+    else:
+        assert np.abs(a.T_query_match - b.T_query_match).max() < 1e-9
+        assert b.residual == pytest.approx(a.residual, rel=1e-9, abs=1e-12)
+
+
+def _match_set(rng, query: G, n: int) -> list[G]:
+    """Revisits at known offsets, neighbours a few metres on, unrelated places, tiny, empty and
+    class-disjoint graphs: the mix one query's shortlist holds."""
+    out = []
+    for _ in range(n):
+        kind = rng.integers(0, 6)
+        if kind <= 2:
+            T = _transform(rng.uniform(-180, 180), [*rng.uniform(-6, 6, 2), rng.uniform(-0.3, 0.3)])
+            noise, drop, extra = rng.uniform(0, 0.4), rng.uniform(0, 0.6), int(rng.integers(0, 30))
+            out.append(_revisit(query.centroids, query.classes, T, rng, noise, drop, extra))
+        elif kind == 3:
+            out.append(_random_graph(rng, int(rng.integers(10, 100)), int(rng.integers(2, 14))))
+        elif kind == 4:
+            out.append(_random_graph(rng, int(rng.integers(0, 4)), 3))
+        else:
+            out.append(_random_graph(rng, int(rng.integers(5, 40)), 4, offset=100))  # no shared class
+    return out
+
+
+@pytest.mark.parametrize("case", range(12))
+def test_batched_check_equals_the_single_pair_check(case: int) -> None:
+    rng = np.random.default_rng(100 + case)
+    n_q = [0, 1, 3, 8, 15, 30, 45, 60, 80, 100, 25, 50][case]
+    query = _random_graph(rng, n_q, int(rng.integers(3, 14)))
+    if case % 3 == 0:  # a tilted sensor: the check works in each graph's gravity frame
+        tilt = Rotation.from_euler("xy", rng.uniform(-4, 4, 2), degrees=True).as_matrix()
+        query = G(query.classes, query.centroids @ tilt, gravity_rotation=tilt)
+    matches = _match_set(rng, query, 24)
+    seeds = [(case, 7, m) for m in range(len(matches))]
+    opts = dict(
+        inlier_m=float(rng.choice([0.5, 1.0])),
+        iterations=int(rng.choice([20, 100, 300])),  # 300: more than one scoring chunk in the reference
+        min_inliers=int(rng.choice([3, 6, 8])),
+        min_inlier_ratio=float(rng.choice([0.0, 0.3])),
+        max_offset_m=[None, 2.75][case % 2],
+    )
+    batched = estimate_relative_poses(query, matches, seeds, mode="2d", **opts)
+    assert len(batched) == len(matches)
+    for g, seed, b in zip(matches, seeds, batched, strict=True):
+        _same(estimate_relative_pose(query, g, mode="2d", seed=seed, **opts), b)
+
+
+def test_batched_check_covers_successes_and_failures() -> None:
+    """The equality test above would be weak if every pair failed (or passed): count both."""
+    outcomes = []
+    for case in range(12):
+        rng = np.random.default_rng(100 + case)
+        n_q = [0, 1, 3, 8, 15, 30, 45, 60, 80, 100, 25, 50][case]
+        query = _random_graph(rng, n_q, int(rng.integers(3, 14)))
+        matches = _match_set(rng, query, 24)
+        seeds = [(case, 7, m) for m in range(len(matches))]
+        outcomes += [r.ok for r in estimate_relative_poses(query, matches, seeds, min_inliers=6)]
+    assert 30 < sum(outcomes) < len(outcomes) - 30
+
+
+def test_batched_check_recovers_known_offsets() -> None:
+    rng = np.random.default_rng(5)
+    cls, xq = _scene(60, seed=4)
+    offsets = [(0, 1, 0), (95, -2, 1.5), (-170, 0.5, -2.5), (33, 2, 2)]
+    truths = [_transform(yaw, [dx, dy, 0.1]) for yaw, dx, dy in offsets]
+    matches = [_revisit(xq, cls, T, rng, 0.05, 0.3, 12) for T in truths]
+    got = estimate_relative_poses(G(cls, xq), matches, [(0, 1, k) for k in range(4)], max_offset_m=3.5)
+    for T, r in zip(truths, got, strict=True):
+        assert r.ok and r.inliers >= 30
+        assert np.allclose(r.T_query_match[:3, 3], T[:3, 3], atol=0.1)
+        assert np.allclose(r.T_query_match[:3, :3], T[:3, :3], atol=0.01)
+
+
+def test_a_pair_does_not_depend_on_its_batch() -> None:
+    rng = np.random.default_rng(9)
+    query = _random_graph(rng, 50, 8)
+    matches = _match_set(rng, query, 16)
+    seeds = [(3, 1, m) for m in range(16)]
+    whole = estimate_relative_poses(query, matches, seeds)
+    reverse = estimate_relative_poses(query, matches[::-1], seeds[::-1])[::-1]
+    for k in range(16):
+        alone = estimate_relative_poses(query, [matches[k]], [seeds[k]])[0]
+        for other in (reverse[k], alone):
+            assert (other.ok, other.inliers) == (whole[k].ok, whole[k].inliers)
+            assert np.array_equal(other.T_query_match, whole[k].T_query_match, equal_nan=True)
+
+
+def test_batched_3d_mode_and_empty_batches() -> None:
+    rng = np.random.default_rng(2)
+    cls, xq = _scene(40)
+    matches = [_revisit(xq, cls, _transform(25, [1, 1, 0.2]), rng, 0.05, 0.3, 10), _random_graph(rng, 30, 12)]
+    seeds = [(0, 0, 1), (0, 0, 2)]
+    batched = estimate_relative_poses(G(cls, xq), matches, seeds, mode="3d")
+    for g, seed, b in zip(matches, seeds, batched, strict=True):
+        _same(estimate_relative_pose(G(cls, xq), g, mode="3d", seed=seed), b)
+    assert estimate_relative_poses(G(cls, xq), [], []) == []
+    with pytest.raises(ValueError, match="seeds"):
+        estimate_relative_poses(G(cls, xq), matches, seeds[:1])
