@@ -77,14 +77,15 @@ def _real_open_log(path: Path, read: dict[str, Any]):
     return open_log(path, ReadOptions(**read))
 
 
-def _real_posed_scans(log_) -> Iterator[Any]:
+def _real_posed_scans(log_, keep: Callable[[int, np.ndarray, int], bool] | None = None) -> Iterator[Any]:
     from sgpr_logs.sync import posed_scans
 
-    return posed_scans(log_)
+    return posed_scans(log_, keep)
 
 
-def _real_keyframer(cfg: DetectConfig) -> Callable[[Any], bool]:
-    """A predicate over posed scans: True for the scans that become keyframes."""
+def _real_keyframer(cfg: DetectConfig) -> Callable[[int, np.ndarray, int], bool]:
+    """A predicate over (stamp_ns, pose, scan index): True for the scans that become keyframes,
+    asked before a cloud is decoded, so the others never are."""
     from sgpr_logs.keyframes import KeyframeConfig, Keyframer
 
     names = {f.name for f in dataclasses.fields(KeyframeConfig)}
@@ -95,7 +96,7 @@ def _real_keyframer(cfg: DetectConfig) -> Callable[[Any], bool]:
     }
     kwargs = {k: v for k, v in wanted.items() if v is not None and k in names}
     keyframer = Keyframer(KeyframeConfig(**kwargs))
-    return lambda ps: keyframer.accept(ps.scan.stamp_ns, ps.pose, ps.scan.index) is not None
+    return lambda stamp_ns, pose, index: keyframer.accept(stamp_ns, pose, index) is not None
 
 
 def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
@@ -118,8 +119,8 @@ class Stages:
     """The other modules' entry points the pipeline calls (tests pass small fakes)."""
 
     open_log: Callable[[Path, dict[str, Any]], Any] = _real_open_log
-    posed_scans: Callable[[Any], Iterator[Any]] = _real_posed_scans
-    keyframer: Callable[[DetectConfig], Callable[[Any], bool]] = _real_keyframer
+    posed_scans: Callable[..., Iterator[Any]] = _real_posed_scans  # (log, keep) -> kept posed scans
+    keyframer: Callable[[DetectConfig], Callable[[int, np.ndarray, int], bool]] = _real_keyframer
     build_graph: Callable[[DetectConfig], Callable[[np.ndarray, np.ndarray], Any]] = _real_build_graph
     load_model: Callable[[DetectConfig], Any] = _real_load_model
 
@@ -322,21 +323,26 @@ def _collect_keyframes(
 
     progress.start("read", total)
     n_scans = 0
+
+    def keep(stamp_ns: int, pose: np.ndarray, index: int) -> bool:
+        """Asked for every placed scan, before its points are decoded."""
+        nonlocal n_scans
+        n_scans += 1
+        progress.advance("read")
+        t0 = time.perf_counter()
+        kept = is_kf(stamp_ns, pose, index)
+        timer.seconds["keyframes"] += time.perf_counter() - t0
+        return kept
+
     try:
-        scans = _named_pose_errors(stages.posed_scans(the_log), path, cloud_topic)
+        scans = _named_pose_errors(stages.posed_scans(the_log, keep), path, cloud_topic)
         while True:
             with timer("read"):
                 ps = next(scans, None)
             if ps is None:
                 break
-            n_scans += 1
-            progress.advance("read")
-            if n_scans == 1:
+            if not kfs.stamps_ns and not inflight:
                 fixed_frame = str(ps.extras.get("fixed_frame") or _role(the_log, "fixed_frame") or "map")
-            with timer("keyframes"):
-                keep = is_kf(ps)
-            if not keep:
-                continue
             scan = ps.scan
             if scan.labels is None:
                 raise LabelError(

@@ -9,8 +9,8 @@ than `ReadOptions.pose_tolerance_s` is skipped with a warning, never extrapolate
 from __future__ import annotations
 
 import logging
-from array import array
-from collections.abc import Iterable, Iterator
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +39,13 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 
 class PoseTrack:
-    """One transform parent <- child over time (a single static sample is valid at all times)."""
+    """One transform parent <- child over time (a single static sample is valid at all times).
+
+    Samples may be appended while a log streams by (`append`); the track answers `at` for the
+    samples it holds so far. Interpolation is between the two neighbouring samples (linear
+    translation; rotation the same slerp as scipy's `Slerp` on that interval), so appending never
+    rebuilds anything but the arrays' tail.
+    """
 
     def __init__(
         self,
@@ -51,26 +57,72 @@ class PoseTrack:
         *,
         static: bool = False,
         source: str = "",
+        allow_empty: bool = False,
     ) -> None:
-        from scipy.spatial.transform import Rotation, Slerp
+        self.parent, self.child, self.static, self.source = parent, child, static, source
+        stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        values = np.empty((stamps.size, 7), dtype=np.float64)
+        values[:, :3] = np.asarray(translations, dtype=np.float64).reshape(-1, 3)
+        values[:, 3:] = np.asarray(quaternions, dtype=np.float64).reshape(-1, 4)
+        self._stamps, self._values, self._n = stamps.copy(), values, stamps.size
+        self._unsorted = True
+        self._settle()
+        if self._n == 0 and not allow_empty:
+            raise PoseError(f"no samples for {parent} -> {child}", topic=source or None)
 
-        order = np.argsort(stamps_ns, kind="stable")
-        stamps = np.asarray(stamps_ns, dtype=np.int64)[order]
-        # Slerp needs strictly increasing times: of repeated stamps keep the last sample written.
+    @classmethod
+    def empty(cls, parent: str, child: str, *, source: str = "") -> PoseTrack:
+        """A track to `append` to."""
+        return cls(
+            parent, child, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)), source=source, allow_empty=True
+        )
+
+    def append(self, stamp_ns: int, translation, quaternion_xyzw, *, static: bool = False) -> None:
+        n = self._n
+        last = int(self._stamps[n - 1]) if n else None
+        if last is not None and stamp_ns == last and not self._unsorted:
+            n -= 1  # a repeated stamp: the sample written last wins
+        elif last is not None and stamp_ns < last:
+            self._unsorted = True  # out of order: sorted once, when next asked
+        if n >= self._stamps.size:
+            grow = max(16, 2 * self._stamps.size)
+            self._stamps = np.resize(self._stamps, grow)
+            self._values = np.resize(self._values, (grow, 7))
+        self._stamps[n] = stamp_ns
+        self._values[n, :3] = translation
+        self._values[n, 3:] = quaternion_xyzw
+        self._n = n + 1
+        self.static = self.static or static
+
+    def _settle(self) -> None:
+        """Sort by stamp; of repeated stamps keep the sample written last (Slerp needs strict order)."""
+        if not self._unsorted:
+            return
+        stamps = self._stamps[: self._n]
+        order = np.argsort(stamps, kind="stable")
+        stamps = stamps[order]
         last_of_run = np.ones(stamps.shape[0], dtype=bool)
         last_of_run[:-1] = stamps[1:] != stamps[:-1]
         idx = order[last_of_run]
-        self.parent, self.child, self.static, self.source = parent, child, static, source
-        self.stamps = stamps[last_of_run]
-        self.translations = np.asarray(translations, dtype=np.float64)[idx]
-        self.quaternions = np.asarray(quaternions, dtype=np.float64)[idx]
-        if self.stamps.size == 0:
-            raise PoseError(f"no samples for {parent} -> {child}", topic=source or None)
-        self._t0 = int(self.stamps[0])
-        self._slerp = None
-        if self.stamps.size > 1 and not static:
-            seconds = (self.stamps - self._t0) * 1e-9
-            self._slerp = Slerp(seconds, Rotation.from_quat(self.quaternions))
+        self._stamps = self._stamps[: self._n][idx].copy()
+        self._values = self._values[: self._n][idx].copy()
+        self._n = self._stamps.size
+        self._unsorted = False
+
+    @property
+    def stamps(self) -> np.ndarray:
+        self._settle()
+        return self._stamps[: self._n]
+
+    @property
+    def translations(self) -> np.ndarray:
+        self._settle()
+        return self._values[: self._n, :3]
+
+    @property
+    def quaternions(self) -> np.ndarray:
+        self._settle()
+        return self._values[: self._n, 3:]
 
     @property
     def start_ns(self) -> int:
@@ -81,78 +133,99 @@ class PoseTrack:
         return int(self.stamps[-1])
 
     def __len__(self) -> int:
-        return int(self.stamps.size)
+        self._settle()
+        return self._n
 
     def at(self, stamp_ns: int, tolerance_ns: int) -> np.ndarray | None:
         """T_parent_child at the stamp; None when outside the range by more than the tolerance."""
+        stamps = self.stamps
+        if stamps.size == 0:
+            return None
+        v = self._values
         if self.static:
-            return _matrix(self.translations[-1], self.quaternions[-1])
-        if stamp_ns <= self.stamps[0]:
-            if self.stamps[0] - stamp_ns > tolerance_ns:
+            return _matrix(v[self._n - 1, :3], v[self._n - 1, 3:])
+        if stamp_ns <= stamps[0]:
+            if stamps[0] - stamp_ns > tolerance_ns:
                 return None
-            return _matrix(self.translations[0], self.quaternions[0])
-        if stamp_ns >= self.stamps[-1]:
-            if stamp_ns - self.stamps[-1] > tolerance_ns:
+            return _matrix(v[0, :3], v[0, 3:])
+        if stamp_ns >= stamps[-1]:
+            if stamp_ns - stamps[-1] > tolerance_ns:
                 return None
-            return _matrix(self.translations[-1], self.quaternions[-1])
-        i = int(np.searchsorted(self.stamps, stamp_ns, side="right"))
-        t_a, t_b = self.stamps[i - 1], self.stamps[i]
+            return _matrix(v[self._n - 1, :3], v[self._n - 1, 3:])
+        from scipy.spatial.transform import Rotation
+
+        i = int(np.searchsorted(stamps, stamp_ns, side="right"))
+        t_a, t_b = stamps[i - 1], stamps[i]
         w = float(stamp_ns - t_a) / float(t_b - t_a)
         T = np.eye(4)
-        T[:3, 3] = (1.0 - w) * self.translations[i - 1] + w * self.translations[i]
-        assert self._slerp is not None
-        T[:3, :3] = self._slerp((stamp_ns - self._t0) * 1e-9).as_matrix()
+        T[:3, 3] = (1.0 - w) * v[i - 1, :3] + w * v[i, :3]
+        r = Rotation.from_quat(v[i - 1 : i + 1, 3:])
+        step = (r[0].inv() * r[1]).as_rotvec()
+        T[:3, :3] = (r[0] * Rotation.from_rotvec(w * step)).as_matrix()
         return T
 
 
-class _EdgeSamples:
-    """Compact accumulation of one edge's samples while a log streams by."""
-
-    def __init__(self) -> None:
-        self.stamps = array("q")
-        self.values = array("d")
-        self.static = False
-        self.source = ""
-
-    def add(self, s: PoseSample) -> None:
-        self.stamps.append(int(s.stamp_ns))
-        self.values.extend((*s.translation.tolist(), *s.rotation_xyzw.tolist()))
-        self.static = self.static or s.is_static
-        self.source = self.source or s.topic
-
-    def track(self, parent: str, child: str) -> PoseTrack:
-        v = np.frombuffer(self.values, dtype=np.float64).reshape(-1, 7)
-        stamps = np.frombuffer(self.stamps, dtype=np.int64)
-        return PoseTrack(parent, child, stamps, v[:, :3], v[:, 3:], static=self.static, source=self.source)
+def _add_sample(track: PoseTrack, s: PoseSample) -> None:
+    track.append(int(s.stamp_ns), s.translation, s.rotation_xyzw, static=s.is_static)
+    track.source = track.source or s.topic
 
 
 class TfTree:
-    """TF frames as a tree (each child has one parent); transforms between any two connected frames."""
+    """TF frames as a tree (each child has one parent); transforms between any two connected frames.
 
-    def __init__(self, tracks: Iterable[PoseTrack]) -> None:
-        self.edges: dict[str, PoseTrack] = {}
+    Built whole (`from_samples`) or grown while a log streams by (`add`, then `settle` at the end,
+    which settles two-parent conflicts with the final sample counts and warns once)."""
+
+    def __init__(self, tracks: Iterable[PoseTrack] = ()) -> None:
+        self._tracks: dict[tuple[str, str], PoseTrack] = {}
         for tr in tracks:
+            self._tracks[(tr.parent, tr.child)] = tr
+        self.edges: dict[str, PoseTrack] = {}
+        self.latest_dynamic_ns: int | None = None  # newest stamp of any moving link seen so far
+        self._link(warn=True)
+
+    def _link(self, warn: bool) -> None:
+        self.edges = {}
+        for tr in self._tracks.values():
             prev = self.edges.get(tr.child)
             if prev is not None and prev.parent != tr.parent:
                 keep = tr if len(tr) > len(prev) else prev
-                log.warning(
-                    "TF frame %s has two parents (%s, %s); using %s",
-                    tr.child,
-                    prev.parent,
-                    tr.parent,
-                    keep.parent,
-                )
+                if warn:
+                    log.warning(
+                        "TF frame %s has two parents (%s, %s); using %s",
+                        tr.child,
+                        prev.parent,
+                        tr.parent,
+                        keep.parent,
+                    )
                 tr = keep
             self.edges[tr.child] = tr
 
+    def add(self, s: PoseSample) -> None:
+        if not s.parent_frame or not s.child_frame or s.parent_frame == s.child_frame:
+            return
+        key = (s.parent_frame, s.child_frame)
+        track = self._tracks.get(key)
+        if track is None:
+            track = self._tracks[key] = PoseTrack.empty(*key)
+            _add_sample(track, s)
+            self._link(warn=False)
+        else:
+            _add_sample(track, s)
+        if not s.is_static:
+            latest = self.latest_dynamic_ns
+            self.latest_dynamic_ns = int(s.stamp_ns) if latest is None else max(latest, int(s.stamp_ns))
+
+    def settle(self) -> None:
+        self._link(warn=True)
+
     @classmethod
     def from_samples(cls, samples: Iterable[PoseSample]) -> TfTree:
-        acc: dict[tuple[str, str], _EdgeSamples] = {}
+        tree = cls()
         for s in samples:
-            if not s.parent_frame or not s.child_frame or s.parent_frame == s.child_frame:
-                continue
-            acc.setdefault((s.parent_frame, s.child_frame), _EdgeSamples()).add(s)
-        return cls(e.track(p, c) for (p, c), e in acc.items())
+            tree.add(s)
+        tree.settle()
+        return tree
 
     @property
     def frames(self) -> set[str]:
@@ -275,17 +348,27 @@ class _PoseSource:
         return "the TF chain's range" if span is None else f"[{span[0]}, {span[1]}] ns"
 
 
-def _track_from_samples(samples: list[PoseSample], topic: str) -> PoseTrack:
-    parents = {s.parent_frame for s in samples}
-    children = {s.child_frame for s in samples}
-    if len(parents) > 1 or len(children) > 1:
-        log.warning(
-            "%s: samples in several frames (%s -> %s); using all", topic, sorted(parents), sorted(children)
-        )
-    acc = _EdgeSamples()
-    for s in samples:
-        acc.add(s)
-    return acc.track(samples[-1].parent_frame, samples[-1].child_frame)
+class _TopicTrack:
+    """A pose topic's samples as they arrive: one track whatever its frames (the frames of its
+    latest sample name it; several frames are warned about at the end)."""
+
+    def __init__(self, topic: str) -> None:
+        self.topic = topic
+        self.track: PoseTrack | None = None
+        self.frames: set[tuple[str, str]] = set()
+
+    def add(self, s: PoseSample) -> None:
+        if self.track is None:
+            self.track = PoseTrack.empty(s.parent_frame, s.child_frame, source=self.topic)
+        self.track.parent, self.track.child = s.parent_frame, s.child_frame
+        self.frames.add((s.parent_frame, s.child_frame))
+        _add_sample(self.track, s)
+
+    def warn_if_mixed(self) -> None:
+        if len(self.frames) > 1:
+            parents = sorted({p for p, _ in self.frames})
+            children = sorted({c for _, c in self.frames})
+            log.warning("%s: samples in several frames (%s -> %s); using all", self.topic, parents, children)
 
 
 def _file_source(path: str, name: str, tf: TfTree, tol_ns: int, option: str) -> _PoseSource:
@@ -299,93 +382,263 @@ def _file_source(path: str, name: str, tf: TfTree, tol_ns: int, option: str) -> 
     return _PoseSource(name, "file", track, tf, tol_ns, of_lidar=True)
 
 
-def _topic_source(topic: str, samples: list[PoseSample], tf: TfTree, tol_ns: int, log_path, option: str):
-    if not samples:
-        raise PoseError("the pose topic has no valid pose samples", path=log_path, topic=topic, option=option)
-    track = _track_from_samples(samples, topic)
-    return _PoseSource(topic, track.parent, track, tf, tol_ns)
+class _PoseInputs:
+    """The pose role and ground truth of a log, from its pose and TF samples as they stream by.
+
+    A source is built once its samples exist (`final=False` answers None before that); with
+    `final=True`, after the last sample, a source that cannot exist is a PoseError naming the
+    option that fixes it."""
+
+    def __init__(self, log_) -> None:
+        self.log_ = log_
+        self.roles = roles = log_.roles
+        self.tol_ns = round(log_.options.pose_tolerance_s * 1e9)
+        if roles.pose_source == "none":
+            raise PoseError(
+                "the log has no pose topic and no TF", path=log_.path, option="--pose-topic or --pose-file"
+            )
+        self.tf = TfTree()
+        self.tracks: dict[str, _TopicTrack] = {}
+        if roles.pose_source == "topic" and roles.pose_topic:
+            self.tracks[roles.pose_topic] = _TopicTrack(roles.pose_topic)
+        if roles.gt_source == "topic" and roles.gt_topic:
+            self.tracks[roles.gt_topic] = _TopicTrack(roles.gt_topic)
+        self.topics = sorted(set(roles.tf_topics) | set(self.tracks))
+        self._pose: _PoseSource | None = None
+        self._gt: _PoseSource | None = None
+        if roles.pose_source == "file":
+            self._pose = _file_source(roles.pose_file, "pose file", self.tf, self.tol_ns, "--pose-file")
+        if roles.gt_source == "file":
+            self._gt = _file_source(roles.gt_file, "gt file", self.tf, self.tol_ns, "--gt-file")
+
+    def add(self, s: PoseSample) -> None:
+        track = self.tracks.get(s.topic)
+        if track is not None:
+            track.add(s)
+        else:
+            self.tf.add(s)
+
+    def finish(self) -> None:
+        """The last sample is in: settle TF conflicts and warn (once) about mixed frames."""
+        self.tf.settle()
+        for track in self.tracks.values():
+            track.warn_if_mixed()
+
+    def _topic(self, topic: str, final: bool, option: str) -> _PoseSource | None:
+        track = self.tracks[topic].track
+        if track is None:
+            if final:
+                raise PoseError(
+                    "the pose topic has no valid pose samples",
+                    path=self.log_.path,
+                    topic=topic,
+                    option=option,
+                )
+            return None
+        return _PoseSource(topic, track.parent, track, self.tf, self.tol_ns)
+
+    def pose_source(self, frame: str, final: bool = False) -> _PoseSource | None:
+        roles = self.roles
+        if roles.pose_source == "tf":
+            if not frame or frame not in self.tf.frames:
+                if final:
+                    known = ", ".join(sorted(self.tf.frames)) or "none"
+                    raise PoseError(
+                        f"the cloud frame {frame!r} is not in the TF tree (frames: {known})",
+                        path=self.log_.path,
+                        option="--pose-topic",
+                    )
+                return None
+            if self._pose is None:
+                self._pose = _PoseSource("TF", "", None, self.tf, self.tol_ns)
+            self._pose.fixed_frame = self.tf.root_of(frame)  # a later map -> odom link moves the root
+        elif self._pose is None:
+            self._pose = self._topic(roles.pose_topic, final, "--pose-topic")
+        elif self._pose.track is not None and roles.pose_source == "topic":
+            self._pose.fixed_frame = self._pose.track.parent
+        return self._pose
+
+    def gt_source(self, final: bool = False) -> _PoseSource | None:
+        if self._gt is None and self.roles.gt_source == "topic":
+            self._gt = self._topic(self.roles.gt_topic, final, "--gt-topic")
+        return self._gt
+
+    def covers(self, stamp_ns: int, frame: str) -> bool:
+        """Whether every stream a scan at this stamp needs has samples past it (its pose is then
+        what the whole log would give, the extrinsic included)."""
+        for t in self.tracks.values():
+            if t.track is None or t.track.end_ns < stamp_ns:
+                return False
+        roles = self.roles
+        if roles.pose_source == "tf":
+            latest = self.tf.latest_dynamic_ns
+            return frame in self.tf.frames and latest is not None and latest >= stamp_ns
+        if roles.pose_source == "topic":
+            body = self.tracks[roles.pose_topic].track.child  # type: ignore[union-attr]
+            tf = self.tf
+            linked = body in tf.frames and frame in tf.frames and tf.connected(body, frame)
+            return not body or not frame or body == frame or linked
+        return True
 
 
 def pose_sources(log_) -> tuple[_PoseSource, _PoseSource | None]:
     """The pose and ground-truth sources of a log, from one pass over its pose and TF topics."""
-    roles = log_.roles
-    tol_ns = round(log_.options.pose_tolerance_s * 1e9)
-    topics = set(roles.tf_topics)
-    if roles.pose_source == "topic" and roles.pose_topic:
-        topics.add(roles.pose_topic)
-    if roles.gt_source == "topic" and roles.gt_topic:
-        topics.add(roles.gt_topic)
-    by_topic: dict[str, list[PoseSample]] = {t: [] for t in topics}
-    tf_samples: list[PoseSample] = []
-    pose_topics = {roles.pose_topic, roles.gt_topic} - {None}
-    for s in log_.pose_samples(sorted(topics)) if topics else ():
-        if s.topic in pose_topics:
-            by_topic[s.topic].append(s)
-        else:
-            tf_samples.append(s)
-    tf = TfTree.from_samples(tf_samples)
-
-    if roles.pose_source == "none":
-        raise PoseError(
-            "the log has no pose topic and no TF", path=log_.path, option="--pose-topic or --pose-file"
-        )
-    if roles.pose_source == "file":
-        pose = _file_source(roles.pose_file, "pose file", tf, tol_ns, "--pose-file")
-    elif roles.pose_source == "topic":
-        pose = _topic_source(
-            roles.pose_topic, by_topic[roles.pose_topic], tf, tol_ns, log_.path, "--pose-topic"
-        )
-    else:
-        frame = log_.cloud_frame()
-        if not frame or frame not in tf.frames:
-            known = ", ".join(sorted(tf.frames)) or "none"
-            raise PoseError(
-                f"the cloud frame {frame!r} is not in the TF tree (frames: {known})",
-                path=log_.path,
-                option="--pose-topic",
-            )
-        pose = _PoseSource("TF", tf.root_of(frame), None, tf, tol_ns)
-
-    gt: _PoseSource | None = None
-    if roles.gt_source == "file":
-        gt = _file_source(roles.gt_file, "gt file", tf, tol_ns, "--gt-file")
-    elif roles.gt_source == "topic":
-        gt = _topic_source(roles.gt_topic, by_topic[roles.gt_topic], tf, tol_ns, log_.path, "--gt-topic")
-    return pose, gt
+    inputs = _PoseInputs(log_)
+    for s in log_.pose_samples(inputs.topics) if inputs.topics else ():
+        inputs.add(s)
+    inputs.finish()
+    pose = inputs.pose_source(log_.cloud_frame() or "", final=True)
+    assert pose is not None
+    return pose, inputs.gt_source(final=True)
 
 
-def posed_scans(log_) -> Iterator[PosedScan]:
-    """Scans with `pose` = T_fixed_lidar (fixed frame of the pose role) and `gt_pose` =
-    T_world_lidar of the ground truth (or None). Scans without a pose, and empty clouds, are
-    skipped with a warning."""
-    pose_src, gt_src = pose_sources(log_)
-    skipped_pose = skipped_empty = missing_gt = 0
-    first_skip: str | None = None
-    for scan in log_.scans():
-        if scan.num_points == 0:
-            skipped_empty += 1
-            continue
-        pose = pose_src.pose(scan)
+PENDING_CLOUDS = 50  # clouds held, undecoded, while their pose samples are still to come
+
+
+@dataclass
+class _Placed:
+    stamp_ns: int
+    frame_id: str
+    index: int
+    pose: np.ndarray | None
+
+
+class _Placer:
+    """Gives clouds their pose as they are released, counting what it skips."""
+
+    def __init__(self, log_, inputs: _PoseInputs, keep: Keep | None) -> None:
+        self.log_, self.inputs, self.keep = log_, inputs, keep
+        self.skipped_pose = self.skipped_empty = self.missing_gt = self.posed = 0
+        self.first_skip: str | None = None
+        self.placed: list[_Placed] = []  # every released cloud, to check against the whole log
+        self.frame = ""
+
+    def place(self, head, decode: Callable[[], Scan | None]) -> Iterator[PosedScan]:
+        """`head`: stamp_ns, frame_id, index and num_points of a cloud; `decode` gives its Scan."""
+        if head.num_points == 0:
+            self.skipped_empty += 1
+            return
+        self.frame = self.frame or head.frame_id
+        pose_src = self.inputs.pose_source(head.frame_id)
+        pose = None if pose_src is None else pose_src.pose(head)
+        self.placed.append(_Placed(int(head.stamp_ns), head.frame_id, int(head.index), pose))
         if pose is None:
-            skipped_pose += 1
-            if first_skip is None:
-                first_skip = f"scan {scan.index} at {scan.stamp_ns} ns is outside {pose_src.range_text(scan)}"
-                log.warning("%s: %s of %s; skipped, not extrapolated", log_.path, first_skip, pose_src.name)
-            continue
+            self.skipped_pose += 1
+            if self.first_skip is None:
+                where = "the pose source's range" if pose_src is None else pose_src.range_text(head)
+                name = "the pose source" if pose_src is None else pose_src.name
+                self.first_skip = f"scan {head.index} at {head.stamp_ns} ns is outside {where}"
+                log.warning("%s: %s of %s; skipped, not extrapolated", self.log_.path, self.first_skip, name)
+            return
+        self.posed += 1
+        gt_src = self.inputs.gt_source()
         gt_pose = None
         if gt_src is not None:
-            gt_pose = gt_src.pose(scan)
-            if gt_pose is None:
-                missing_gt += 1
-        extras = {"fixed_frame": pose_src.fixed_frame}
+            gt_pose = gt_src.pose(head)
+            self.missing_gt += gt_pose is None
+        if self.keep is not None and not self.keep(int(head.stamp_ns), pose, int(head.index)):
+            return
+        scan = decode()
+        if scan is None:
+            return
+        if scan.num_points == 0:
+            self.skipped_empty += 1
+            return
+        extras = {"fixed_frame": pose_src.fixed_frame}  # type: ignore[union-attr]
         if gt_src is not None:
             extras["gt_frame"] = gt_src.fixed_frame
         yield PosedScan(scan=scan, pose=pose, gt_pose=gt_pose, extras=extras)
-    if skipped_pose:
-        log.warning(
-            "%s: %d scans skipped: outside the time range of %s", log_.path, skipped_pose, pose_src.name
-        )
-    if skipped_empty:
-        log.warning("%s: %d empty clouds skipped", log_.path, skipped_empty)
-    if missing_gt and gt_src is not None:
-        log.warning("%s: %d scans have no ground-truth pose (outside %s)", log_.path, missing_gt, gt_src.name)
+
+    def finish(self, check: bool) -> None:
+        path = self.log_.path
+        if self.posed == 0:
+            self.inputs.pose_source(self.frame, final=True)  # the reason, when there is one
+        if self.inputs.roles.gt_source == "topic":
+            self.inputs.gt_source(final=True)
+        if check:
+            self._check_against_whole_log()
+        pose_src = self.inputs.pose_source(self.frame)
+        if self.skipped_pose:
+            name = pose_src.name if pose_src is not None else "the pose source"
+            log.warning("%s: %d scans skipped: outside the time range of %s", path, self.skipped_pose, name)
+        if self.skipped_empty:
+            log.warning("%s: %d empty clouds skipped", path, self.skipped_empty)
+        gt_src = self.inputs.gt_source()
+        if self.missing_gt and gt_src is not None:
+            log.warning(
+                "%s: %d scans have no ground-truth pose (outside %s)", path, self.missing_gt, gt_src.name
+            )
+
+    def _check_against_whole_log(self) -> None:
+        """Poses given before the last sample arrived, against the poses the whole log gives."""
+        worst, differ, late = 0.0, 0, 0
+        for p in self.placed:
+            src = self.inputs.pose_source(p.frame_id)
+            now = None if src is None else src.pose(p)
+            if p.pose is None:
+                late += now is not None
+            elif now is None:
+                differ += 1
+            else:
+                gap = float(np.abs(now - p.pose).max())
+                if gap > 1e-6:
+                    differ += 1
+                    worst = max(worst, gap)
+        if differ or late:
+            log.warning(
+                "%s: the pose samples run more than %d clouds behind the clouds: %d scans were placed "
+                "before all their pose samples arrived (off by up to %.3g) and %d skipped whose pose "
+                "came later",
+                self.log_.path,
+                PENDING_CLOUDS,
+                differ,
+                worst,
+                late,
+            )
+
+
+Keep = Callable[[int, np.ndarray, int], bool]
+
+
+def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
+    """Scans with `pose` = T_fixed_lidar (fixed frame of the pose role) and `gt_pose` =
+    T_world_lidar of the ground truth (or None). Scans without a pose, and empty clouds, are
+    skipped with a warning.
+
+    `keep(stamp_ns, pose, index)`, when given, is asked for every placed cloud in order before its
+    points are decoded; only the clouds it keeps are decoded and yielded (keyframing this way
+    skips decoding the others).
+
+    The log is read once: clouds wait, undecoded, until the pose streams have samples past their
+    stamp (at most PENDING_CLOUDS of them). A log whose clouds must be paired with a label topic
+    is read twice instead (poses first), as is any reader without the interleaved stream.
+    """
+    inputs = _PoseInputs(log_)
+    placer = _Placer(log_, inputs, keep)
+    stream = getattr(log_, "cloud_and_pose_stream", None)
+    if stream is None or getattr(log_.roles, "label_topic", None):
+        for s in log_.pose_samples(inputs.topics) if inputs.topics else ():
+            inputs.add(s)
+        inputs.finish()
+        inputs.pose_source(log_.cloud_frame() or "", final=True)
+        inputs.gt_source(final=True)
+        for scan in log_.scans():
+            yield from placer.place(scan, lambda scan=scan: scan)
+        placer.finish(check=False)
+        return
+    pending: deque = deque()
+    for item in stream(inputs.topics):
+        if isinstance(item, PoseSample):
+            inputs.add(item)
+        else:
+            pending.append(item)
+        while pending and (
+            len(pending) > PENDING_CLOUDS or inputs.covers(pending[0].stamp_ns, pending[0].frame_id)
+        ):
+            head = pending.popleft()
+            yield from placer.place(head, lambda head=head: log_.scan_of(head))
+    inputs.finish()
+    while pending:
+        head = pending.popleft()
+        yield from placer.place(head, lambda head=head: log_.scan_of(head))
+    placer.finish(check=True)

@@ -69,7 +69,7 @@ class FakeLog:
         self.closed = True
 
 
-def fake_posed_scans(log: FakeLog):
+def fake_posed_scans(log: FakeLog, keep=None):
     if not log.with_poses:
         return
     classes, lm = _world()
@@ -80,6 +80,8 @@ def fake_posed_scans(log: FakeLog):
         pts = np.repeat(local[vis], 20, axis=0) + rng.normal(0, 0.05, (20 * len(vis), 3))
         labels = (np.repeat(classes[vis], 20) | (np.repeat(vis + 1, 20) << 16)).astype(np.uint32)
         stamp = 1_000_000_000 + int(i * 1e9 / log.rate_hz)
+        if keep is not None and not keep(stamp, T, i):
+            continue
         scan = Scan(
             stamp_ns=stamp,
             frame_id="lidar",
@@ -137,7 +139,7 @@ def fake_stages(poses=None, **log_kwargs) -> Stages:
     return Stages(
         open_log=lambda path, read: FakeLog(Path(path), poses, **log_kwargs),
         posed_scans=fake_posed_scans,
-        keyframer=lambda cfg: lambda ps: True,
+        keyframer=lambda cfg: lambda stamp_ns, pose, index: True,
         build_graph=fake_build_graph,
         load_model=lambda cfg: FakeModel(),
     )

@@ -195,3 +195,83 @@ def test_namespaced_tf_pose_topic_reads_it_and_its_static_sibling(tmp_path):
     for ps in out:
         np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
         assert ps.extras["fixed_frame"] == "odom"
+
+
+def _delayed(msgs: list[Msg], topics: set[str], delay_ns: int) -> list[Msg]:
+    """The same messages with some topics received `delay_ns` late (header stamps unchanged)."""
+    return [Msg(m.topic, m.msgtype, m.log_time_ns + delay_ns, m.msg) if m.topic in topics else m for m in msgs]
+
+
+@pytest.mark.parametrize("fmt", ["mcap-zstd", "ros1"])
+def test_one_pass_waits_for_late_pose_samples_and_a_late_static_extrinsic(tmp_path, fmt, caplog):
+    # Odometry 0.35 s late, and /tf_static only after the last cloud: every pose is still exact.
+    msgs = _delayed(sim_messages(n_scans=8), {"/odom", "/ground_truth/odom", "/tf"}, 350_000_000)
+    msgs = _delayed(msgs, {"/tf_static"}, 5_000_000_000)
+    path = write_log(tmp_path / f"late{suffix(fmt)}", fmt, msgs)
+    with caplog.at_level(logging.WARNING), open_log(path) as log:
+        out = list(posed_scans(log))
+    assert [ps.scan.index for ps in out] == list(range(8))
+    for ps in out:
+        np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
+        np.testing.assert_allclose(ps.gt_pose, _expected(ps.scan.stamp_ns, 0.0), atol=2e-4)
+    assert abs(out[0].pose[2, 3] - 1.8) < 1e-6  # the extrinsic that came last was applied
+    assert "behind the clouds" not in caplog.text and "does not link" not in caplog.text
+
+
+def test_one_pass_gives_the_two_pass_poses(tmp_path, monkeypatch):
+    msgs = _delayed(sim_messages(n_scans=6), {"/odom"}, 120_000_000)
+    path = write_log(tmp_path / "same.mcap", "mcap", msgs)
+    with open_log(path) as log:
+        one = list(posed_scans(log))
+    from sgpr_logs.reader.log import Log
+
+    monkeypatch.delattr(Log, "cloud_and_pose_stream")  # the fallback: poses first, then clouds
+    with open_log(path) as log:
+        two = list(posed_scans(log))
+    assert len(one) == len(two) == 6
+    for a, b in zip(one, two, strict=True):
+        assert a.scan.stamp_ns == b.scan.stamp_ns and a.extras == b.extras
+        np.testing.assert_allclose(a.pose, b.pose, atol=1e-12)
+        np.testing.assert_allclose(a.gt_pose, b.gt_pose, atol=1e-12)
+        np.testing.assert_array_equal(a.scan.xyz, b.scan.xyz)
+
+
+def test_keep_decodes_only_the_kept_clouds(tmp_path, monkeypatch):
+    from sgpr_logs.reader.log import Log
+
+    path = write_log(tmp_path / "keep.mcap", "mcap", sim_messages(n_scans=6))
+    with open_log(path) as log:
+        every = list(posed_scans(log))
+    decoded: list[int] = []
+    real = Log.scan_of
+
+    def counting(self, cloud):
+        decoded.append(cloud.index)
+        return real(self, cloud)
+
+    monkeypatch.setattr(Log, "scan_of", counting)
+    asked: list[int] = []
+
+    def keep(stamp_ns, pose, index):
+        asked.append(index)
+        np.testing.assert_allclose(pose, every[index].pose, atol=1e-12)  # placed before decoding
+        return index % 2 == 0
+
+    with open_log(path) as log:
+        kept = list(posed_scans(log, keep))
+    assert asked == list(range(6))
+    assert decoded == [0, 2, 4] == [ps.scan.index for ps in kept]
+    np.testing.assert_array_equal(kept[1].scan.xyz, every[2].scan.xyz)
+
+
+def test_pose_samples_later_than_the_cloud_window_warn(tmp_path, monkeypatch, caplog):
+    import sgpr_logs.sync as sync
+
+    monkeypatch.setattr(sync, "PENDING_CLOUDS", 2)
+    # Odometry 1 s late: more than 2 clouds (0.2 s) behind, so the first clouds go out without it.
+    msgs = _delayed(sim_messages(n_scans=8), {"/odom"}, 1_000_000_000)
+    path = write_log(tmp_path / "lag.mcap", "mcap", msgs)
+    with caplog.at_level(logging.WARNING), open_log(path) as log:
+        out = list(posed_scans(log))
+    assert 0 < len(out) < 8
+    assert "run more than 2 clouds behind the clouds" in caplog.text

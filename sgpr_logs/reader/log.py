@@ -29,6 +29,19 @@ LABEL_WINDOW = 8  # clouds (or label clouds) held while waiting for their partne
 
 
 @dataclass(frozen=True)
+class CloudMessage:
+    """A cloud read but not yet decoded into points: its header is enough to place it in time and
+    space, so clouds that will not be used need never be decoded (`Log.scan_of`)."""
+
+    raw: RawMessage
+    msg: object
+    index: int
+    stamp_ns: int
+    frame_id: str
+    num_points: int  # width x height, before non-finite rows are dropped
+
+
+@dataclass(frozen=True)
 class ReadOptions:
     """How to read a log; every field has a CLI flag of the same name (sgpr_logs.reader.options)."""
 
@@ -153,6 +166,45 @@ class Log:
             scan = self._scan(raw, msg, index, require, None)
             if scan is not None:
                 yield scan
+
+    def cloud_and_pose_stream(self, pose_topics: Iterable[str]) -> Iterator[CloudMessage | PoseSample]:
+        """One pass in file order over the cloud topic and the given pose / TF topics: pose samples,
+        and clouds with their points left undecoded (labels from a field; a label topic needs the
+        pairing of `scans`)."""
+        roles = self.roles
+        if roles.label_topic:
+            raise SgprError("a label topic needs scans(), not the interleaved stream", topic=roles.label_topic)
+        cloud_topic = roles.cloud_topic
+        use_log = self.options.stamp_source == "log"
+        types = self.topics()
+        warned: set[str] = set()
+
+        def zero_stamp(topic: str) -> None:
+            if topic not in warned:
+                warned.add(topic)
+                log.warning("%s: %s has zero header stamps; using log time", self.path, topic)
+
+        index = 0
+        for raw in self.container.messages([cloud_topic, *pose_topics]):
+            if raw.topic == cloud_topic:
+                msg = self._decode_cloud(raw, index)
+                if msg is not None:
+                    frame = str(msg.header.frame_id).lstrip("/")  # type: ignore[attr-defined]
+                    yield CloudMessage(raw, msg, index, self._stamp(msg, raw), frame, point_count(msg))
+                index += 1
+                continue
+            msgtype = raw.msgtype or types[raw.topic].msgtype
+            try:
+                msg = self.container.decode(raw)
+            except MessageDecodeError as exc:
+                log.warning("%s: %s message skipped: %s", self.path, raw.topic, exc.message)
+                continue
+            yield from pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log, zero_stamp)
+
+    def scan_of(self, cloud: CloudMessage) -> Scan | None:
+        """The points of a cloud from `cloud_and_pose_stream` (None: undecodable, with a warning)."""
+        require = self.roles.label_field != DEFAULT_LABEL_FIELD
+        return self._scan(cloud.raw, cloud.msg, cloud.index, require, None)
 
     def _decode_cloud(self, raw: RawMessage, index: int):
         """The decoded message, or None for an undecodable one after the first (a damaged log
