@@ -14,6 +14,7 @@ from pathlib import Path
 
 from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import RawMessage, TopicInfo, normalize_msgtype
+from sgpr_logs.reader.foxglove_pointcloud import FOXGLOVE_POINTCLOUD
 
 log = logging.getLogger(__name__)
 
@@ -260,9 +261,17 @@ class McapContainer:
     def decode(self, raw: RawMessage) -> object:
         from rosbags.serde import SerdeError
 
+        if raw.encoding == "json" and raw.msgtype == FOXGLOVE_POINTCLOUD:
+            from sgpr_logs.reader.foxglove_pointcloud import decode_foxglove_pointcloud
+
+            try:
+                return decode_foxglove_pointcloud(raw.data)
+            except MessageDecodeError as exc:
+                raise MessageDecodeError(exc.message, path=self.path, topic=raw.topic) from None
         if raw.encoding not in self._known:
             raise MessageDecodeError(
-                f"message encoding {raw.encoding!r} is not supported (cdr or ros1 only)",
+                f"message encoding {raw.encoding!r} of {raw.msgtype or 'this topic'} is not supported "
+                f"(cdr, ros1, or json {FOXGLOVE_POINTCLOUD})",
                 path=self.path,
                 topic=raw.topic,
             )

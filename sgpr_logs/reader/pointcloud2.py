@@ -119,15 +119,15 @@ def point_records(msg, names: list[str]) -> np.ndarray:
     return np.frombuffer(buf, dtype=dtype, count=n)
 
 
-def _xyz_view(msg) -> tuple[np.ndarray, np.ndarray | None]:
-    """(N, 3) x, y, z: a strided view when they sit side by side with one type (and the same bytes
-    as one opaque (N,) field, which numpy gathers fast), else a float32 copy and None."""
-    by_name = {}
-    for f in cloud_fields(msg):
-        by_name.setdefault(f.name, f)
+def _xyz_source(msg, by_name: dict[str, CloudField], buf: np.ndarray, n: int) -> tuple[np.ndarray, bool]:
+    """x, y, z as one strided array over the message buffer and whether it is raw float32 bytes.
+
+    Native float32 side by side (nearly every LiDAR driver) is an opaque (N,) 12-byte view, which
+    numpy gathers with one memcpy per point; any other layout is a typed (N, 3) view or copy."""
     x, y, z = by_name["x"], by_name["y"], by_name["z"]
     code = DATATYPES.get(x.datatype)
     size = np.dtype(code).itemsize if code else 0
+    step = int(msg.point_step)
     packed = (
         code is not None
         and x.datatype == y.datatype == z.datatype
@@ -135,7 +135,7 @@ def _xyz_view(msg) -> tuple[np.ndarray, np.ndarray | None]:
         and y.offset == x.offset + size
         and z.offset == x.offset + 2 * size
         and x.offset >= 0
-        and x.offset + 3 * size <= int(msg.point_step)
+        and x.offset + 3 * size <= step
     )
     if not packed:
         records = point_records(msg, ["x", "y", "z"])
@@ -143,17 +143,27 @@ def _xyz_view(msg) -> tuple[np.ndarray, np.ndarray | None]:
         for i, c in enumerate("xyz"):
             col = records[c]
             xyz[:, i] = col[:, 0] if col.ndim > 1 else col
-        return xyz, None
-    buf, n = _point_bytes(msg)
-    if n == 0:
-        return np.zeros((0, 3), dtype=np.float32), None
+        return xyz, False
     order = ">" if msg.is_bigendian else "<"
-    step = int(msg.point_step)
-    typed = np.dtype(
-        {"names": ["p"], "formats": [(order + code, (3,))], "offsets": [x.offset], "itemsize": step}
-    )
-    opaque = np.dtype({"names": ["p"], "formats": [f"V{3 * size}"], "offsets": [x.offset], "itemsize": step})
-    return np.frombuffer(buf, dtype=typed, count=n)["p"], np.frombuffer(buf, dtype=opaque, count=n)["p"]
+    if code == "f4" and np.dtype(order + code).isnative:
+        return np.ndarray((n,), dtype="V12", buffer=buf, offset=x.offset, strides=(step,)), True
+    return np.ndarray((n, 3), dtype=order + code, buffer=buf, offset=x.offset, strides=(step, size)), False
+
+
+def _label_source(msg, by_name: dict[str, CloudField], buf: np.ndarray, n: int, name: str) -> np.ndarray:
+    """The label field (its first element) as a strided (N,) view; integer types only."""
+    f = by_name[name]
+    code = DATATYPES.get(f.datatype)
+    if code is None or code[0] not in "iu":
+        kind = DATATYPE_NAMES.get(f.datatype, f"unknown({f.datatype})")
+        raise LabelError(f"label field {name!r} is {kind}, not an integer type", option="--label-field")
+    dtype = np.dtype((">" if msg.is_bigendian else "<") + code)
+    if f.offset < 0 or f.offset + dtype.itemsize > int(msg.point_step):
+        raise MessageDecodeError(
+            f"PointCloud2 field {name!r} (offset {f.offset}, {dtype.itemsize} bytes) "
+            f"lies outside point_step {int(msg.point_step)}"
+        )
+    return np.ndarray((n,), dtype=dtype, buffer=buf, offset=f.offset, strides=(int(msg.point_step),))
 
 
 def _labels_of(records: np.ndarray, name: str) -> np.ndarray:
@@ -176,51 +186,62 @@ def decode_pointcloud2(
 ) -> DecodedCloud:
     """Finite xyz rows and their labels: from `label_field` when the cloud has it, or `labels`
     given per raw point (a label topic); non-finite rows are dropped from both."""
-    names = {f.name for f in cloud_fields(msg)}
-    missing = [c for c in ("x", "y", "z") if c not in names]
+    by_name: dict[str, CloudField] = {}
+    for f in cloud_fields(msg):
+        by_name.setdefault(f.name, f)
+    missing = [c for c in ("x", "y", "z") if c not in by_name]
     if missing:
-        raise MessageDecodeError(f"PointCloud2 has no field {', '.join(missing)} (fields: {sorted(names)})")
-    use_label = labels is None and label_field is not None and label_field in names
+        raise MessageDecodeError(f"PointCloud2 has no field {', '.join(missing)} (fields: {sorted(by_name)})")
+    use_label = labels is None and label_field is not None and label_field in by_name
     if require_label and not use_label:
         raise LabelError(
-            f"the cloud has no field {label_field!r} (fields: {', '.join(sorted(names))})",
+            f"the cloud has no field {label_field!r} (fields: {', '.join(sorted(by_name))})",
             option="--label-field",
         )
-    view, opaque = _xyz_view(msg)
-    n = view.shape[0]
-    if use_label:
-        labels = _labels_of(point_records(msg, [label_field]), label_field)
-    elif labels is not None and labels.shape[0] != n:
-        raise LabelError(f"{labels.shape[0]} labels for a cloud of {n} points")
-    # Blocks of BLOCK points stay in cache while each is checked and gathered (about 1.7x faster
-    # than whole-cloud passes). NaN and inf propagate through the sum (inf - inf is NaN), so one
-    # sum finds every bad row (rows whose sum overflows, |coordinate| > 1e38, go too).
-    src = opaque if opaque is not None else view
-    xs: list[np.ndarray] = []
-    ls: list[np.ndarray] = []
-    dropped = 0
+    buf, n = _point_bytes(msg)
+    lab_src = _label_source(msg, by_name, buf, n, label_field) if use_label else labels
+    if lab_src is not None and lab_src.shape[0] != n:
+        raise LabelError(f"{lab_src.shape[0]} labels for a cloud of {n} points")
+    src, raw_f4 = _xyz_source(msg, by_name, buf, n)
+    # Block by block (BLOCK points stay in L2 while each is gathered, checked and compacted) into
+    # preallocated outputs: every point is read from the message once and written once, and a
+    # block without bad rows (nearly all of them) is not compacted at all. NaN and inf propagate
+    # through x + y + z (inf - inf is NaN), so one sum finds every bad row (rows whose sum
+    # overflows, |coordinate| > 1e38, go too).
+    rows = np.empty((n, 3), dtype=np.float32)
+    flat = rows.view("V12").reshape(n)  # one 12-byte item per row: boolean indexing is fast on it
+    dst = flat if raw_f4 else rows
+    out_labels = np.empty(n, dtype=np.uint32) if lab_src is not None else None
+    total = np.empty(min(n, BLOCK), dtype=np.float32)
+    finite = np.empty(min(n, BLOCK), dtype=bool)
+    kept = 0
     with np.errstate(invalid="ignore", over="ignore"):
         for start in range(0, n, BLOCK):
-            part = view[start : start + BLOCK]
-            finite = np.isfinite(part[:, 0] + part[:, 1] + part[:, 2])
-            if finite.all():
-                xs.append(src[start : start + BLOCK])
-                if labels is not None:
-                    ls.append(labels[start : start + BLOCK])
+            stop = min(start + BLOCK, n)
+            m = stop - start
+            dst[kept : kept + m] = src[start:stop]  # gathers (and converts) into place
+            block = rows[kept : kept + m]
+            s, ok = total[:m], finite[:m]
+            np.add(block[:, 0], block[:, 1], out=s)
+            np.add(s, block[:, 2], out=s)
+            np.isfinite(s, out=ok)
+            if ok.all():
+                if out_labels is not None:
+                    out_labels[kept : kept + m] = lab_src[start:stop]
+                kept += m
                 continue
-            keep = np.flatnonzero(finite)  # take() by index gathers fastest
-            dropped += part.shape[0] - keep.shape[0]
-            xs.append(src[start : start + BLOCK].take(keep, axis=0))
-            if labels is not None:
-                ls.append(labels[start : start + BLOCK].take(keep))
-    # concatenate always copies: the scan never holds a view of the message buffer.
-    rows = np.concatenate(xs) if xs else src[:0].copy()
-    xyz = rows.view(view.dtype).reshape(-1, 3) if opaque is not None else rows
-    xyz = xyz.astype(np.float32, copy=False) if xyz.dtype.isnative else xyz.astype(np.float32)
-    if labels is not None:
-        labels = np.concatenate(ls) if ls else labels[:0].copy()
-        labels = labels.astype(np.uint32, copy=False) if labels.dtype.isnative else labels.astype(np.uint32)
-    return DecodedCloud(xyz, labels, dropped, str(msg.header.frame_id).lstrip("/"), header_stamp_ns(msg))
+            good = int(np.count_nonzero(ok))
+            flat[kept : kept + good] = flat[kept : kept + m][ok]  # the right side is a copy first
+            if out_labels is not None:
+                out_labels[kept : kept + good] = lab_src[start:stop][ok]
+            kept += good
+    xyz = rows[:kept] if kept == n else rows[:kept].copy()
+    origin = getattr(msg, "origin", None)  # foxglove.PointCloud: points relative to a pose in the frame
+    if origin is not None and kept:
+        xyz = (xyz.astype(np.float64) @ origin[:3, :3].T + origin[:3, 3]).astype(np.float32)
+    if out_labels is not None and kept != n:
+        out_labels = out_labels[:kept].copy()
+    return DecodedCloud(xyz, out_labels, n - kept, str(msg.header.frame_id).lstrip("/"), header_stamp_ns(msg))
 
 
 def decode_label_cloud(msg, label_field: str) -> np.ndarray:

@@ -1,9 +1,10 @@
 """Which topic plays which role (cloud, labels, pose, ground truth), found from types and names.
 
-Rules (docs/internals.md): the cloud topic is the only PointCloud2 topic; the pose topic is the
-only Odometry / PoseStamped / PoseWithCovarianceStamped topic whose name does not look like
-ground truth, else TF; a pose topic whose name looks like ground truth is the gt role. Anything
-ambiguous is a one-line TopicError listing the candidates and the option that settles it.
+Rules (docs/internals.md): the cloud topic is the only PointCloud2 (or JSON foxglove.PointCloud)
+topic; the pose topic is the only Odometry / PoseStamped / PoseWithCovarianceStamped topic whose
+name does not look like ground truth, else TF; a pose topic whose name looks like ground truth is
+the gt role. Anything ambiguous is a one-line TopicError listing the candidates and the option
+that settles it.
 """
 
 from __future__ import annotations
@@ -13,7 +14,10 @@ from dataclasses import dataclass
 
 from sgpr_logs.errors import TopicError
 from sgpr_logs.reader.containers import TopicInfo
+from sgpr_logs.reader.foxglove_pointcloud import FOXGLOVE_POINTCLOUD
 from sgpr_logs.reader.pose_messages import POINTCLOUD2, POSE_TYPES, TF_MESSAGE, TF_TOPICS
+
+CLOUD_TYPES = (POINTCLOUD2, FOXGLOVE_POINTCLOUD)  # both decode to the same Scan
 
 _GT_WORDS = re.compile(r"ground_?truth|groundtruth", re.IGNORECASE)
 
@@ -90,18 +94,18 @@ def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True
     # unless named; a named empty topic is an error in `_require`.
     known = _counts_known(topics)
     full = {n: t for n, t in topics.items() if t.count > 0 or not known}
-    clouds = [t for t in full.values() if t.msgtype == POINTCLOUD2]
+    clouds = [t for t in full.values() if t.msgtype in CLOUD_TYPES]
     if opts.label_topic:
-        _require(topics, opts.label_topic, "--label-topic", (POINTCLOUD2,), "PointCloud2")
+        _require(topics, opts.label_topic, "--label-topic", CLOUD_TYPES, "PointCloud2")
     if opts.cloud_topic:
-        cloud = _require(topics, opts.cloud_topic, "--cloud-topic", (POINTCLOUD2,), "PointCloud2").name
+        cloud = _require(topics, opts.cloud_topic, "--cloud-topic", CLOUD_TYPES, "PointCloud2").name
     else:
         candidates = [t for t in clouds if t.name != opts.label_topic]
         if not require_cloud and len(candidates) != 1:
             candidates = [TopicInfo("", POINTCLOUD2, 0)]
         if not candidates:
             others = describe(list(topics.values())) or "none"
-            empty = [t for t in topics.values() if t.msgtype == POINTCLOUD2 and t.name != opts.label_topic]
+            empty = [t for t in topics.values() if t.msgtype in CLOUD_TYPES and t.name != opts.label_topic]
             what = "no PointCloud2 topic with messages" if empty else "no PointCloud2 topic"
             raise TopicError(f"{what} in the log (topics: {others})", option="--cloud-topic")
         if len(candidates) > 1:
