@@ -303,9 +303,13 @@ def estimate_relative_poses(
     seg = seg_base[valid][:, None, None] + draws  # (V, n_draw, need) segment of each drawn query node
     iq = seg_i[seg]
     jm = corr_m[seg_off[seg] + np.floor(u * seg_len[seg]).astype(np.int64)]
-    good = iq[..., 0] != iq[..., 1]
-    dq = np.linalg.norm(pq[iq[..., 0]] - pq[iq[..., 1]], axis=-1)
-    dm = np.linalg.norm(pm[jm[..., 0]] - pm[jm[..., 1]], axis=-1)
+    i0, i1, j0, j1 = iq[..., 0], iq[..., 1], jm[..., 0], jm[..., 1]
+    good = i0 != i1
+    # The single-pair check's norms, bit for bit: sqrt(x * x + y * y).
+    nqx, nqy, nmx, nmy = xq[:, 0], xq[:, 1], xm[:, 0], xm[:, 1]
+    ax, ay = nqx[i0] - nqx[i1], nqy[i0] - nqy[i1]
+    bx, by = nmx[j0] - nmx[j1], nmy[j0] - nmy[j1]
+    dq, dm = np.sqrt(ax * ax + ay * ay), np.sqrt(bx * bx + by * by)
     good &= (np.abs(dq - dm) < inlier_m) & (dq > 2.0 * inlier_m)
     good &= np.cumsum(good, axis=1) <= iterations  # the first `iterations` survivors
     hv, hd = np.nonzero(good)  # pair-major, draw order within a pair
@@ -379,46 +383,44 @@ def estimate_relative_poses(
     s_len, s_off = seg_len[segs], seg_off[segs]
     corr = _ranges(s_off, s_len)
     sub_off = _exclusive_cumsum(s_len)
-    cv = slot[corr_pair[corr]]
-    sv = slot[seg_pair[segs]]
+    sv = slot[seg_pair[segs]]  # refined pair of each segment
+    cv = np.repeat(sv, s_len)  # ... and of each correspondence
     cqx, cqy, cmx, cmy = qx[corr], qy[corr], mx[corr], my[corr]
+    dqx, dqy = pq[seg_i[segs], 0], pq[seg_i[segs], 1]  # each segment's query node
     active = np.ones(V, dtype=bool)
-    have = np.zeros(V, dtype=bool)
-    sel_seg = np.zeros(len(segs), dtype=bool)
-    sel_m = np.zeros(len(segs), dtype=np.int64)
-    for _ in range(3):
-        ex = cqx - (cmx * c[cv] - cmy * s[cv] + tx[cv])
-        ey = cqy - (cmx * s[cv] + cmy * c[cv] + ty[cv])
+    last = np.full(V, -1)  # the last iteration whose association a pair kept
+    kept_inl, kept_at = [], []
+    for it in range(3):
+        cc, ss = c[cv], s[cv]
+        ex = cqx - (cmx * cc - cmy * ss + tx[cv])
+        ey = cqy - (cmx * ss + cmy * cc + ty[cv])
         near, at = _segment_argmin(np.sqrt(ex * ex + ey * ey), sub_off, s_len)
         inl = near < inlier_m
-        n_in = np.bincount(sv[inl], minlength=V)
-        active &= n_in >= need
+        active &= np.bincount(sv[inl], minlength=V) >= need
         if not active.any():
             break
-        upd = active[sv]
-        sel_seg[upd] = inl[upd]
-        sel_m[upd] = corr_m[corr[at[upd]]]
-        have |= active
-        use = sel_seg & upd
-        w = sv[use]
-        src = pm[sel_m[use]]
-        dst = pq[seg_i[segs[use]]]
-        n = np.bincount(w, minlength=V).astype(np.float64)
-        n[n == 0] = 1.0
-        cs = np.stack([np.bincount(w, src[:, k], V) for k in range(2)], axis=1) / n[:, None]
-        cd = np.stack([np.bincount(w, dst[:, k], V) for k in range(2)], axis=1) / n[:, None]
-        a, b = src - cs[w], dst - cd[w]
-        cross = np.bincount(w, a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], V)
-        dot = np.bincount(w, a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1], V)
-        ang = np.arctan2(cross, dot)
+        last[active] = it
+        kept_inl.append(inl)
+        kept_at.append(at)
+        use = inl & active[sv]
+        w, a_ = sv[use], at[use]
+        sx, sy, gx, gy = cmx[a_], cmy[a_], dqx[use], dqy[use]
+        n = np.maximum(np.bincount(w, minlength=V), 1)
+        csx, csy = np.bincount(w, sx, V) / n, np.bincount(w, sy, V) / n
+        cdx, cdy = np.bincount(w, gx, V) / n, np.bincount(w, gy, V) / n
+        sx, sy, gx, gy = sx - csx[w], sy - csy[w], gx - cdx[w], gy - cdy[w]
+        ang = np.arctan2(np.bincount(w, sx * gy - sy * gx, V), np.bincount(w, sx * gx + sy * gy, V))
         nc_, ns_ = np.cos(ang), np.sin(ang)
-        ntx = cd[:, 0] - (nc_ * cs[:, 0] - ns_ * cs[:, 1])
-        nty = cd[:, 1] - (ns_ * cs[:, 0] + nc_ * cs[:, 1])
         c, s = np.where(active, nc_, c), np.where(active, ns_, s)
-        tx, ty = np.where(active, ntx, tx), np.where(active, nty, ty)
-
+        tx = np.where(active, cdx - (nc_ * csx - ns_ * csy), tx)
+        ty = np.where(active, cdy - (ns_ * csx + nc_ * csy), ty)
+    have = last >= 0
     if not have.any():
         return out
+    pick = np.maximum(last[sv], 0)
+    sel_seg = np.stack(kept_inl)[pick, np.arange(len(segs))] & have[sv]
+    sel_m = corr_m[corr[np.stack(kept_at)[pick, np.arange(len(segs))]]]
+
     # Height offset (median), residual in 3D, back to the sensor frames.
     w = sv[sel_seg]
     qrow, mrow = seg_i[segs[sel_seg]], sel_m[sel_seg]
