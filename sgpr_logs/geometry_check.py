@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 _CHUNK = 256  # hypotheses scored per array pass (bounds memory at ~_CHUNK x 100 x 100 floats)
+_MAX_SCORES = 1 << 21  # (hypothesis, correspondence) distances per batched pass: 16 MB
 
 
 @dataclass(frozen=True)
@@ -354,17 +355,21 @@ def estimate_relative_poses(
         axis=1,
     )
     sizes = n_hyp * n_corr[valid]
-    block = _exclusive_cumsum(sizes)
-    d2 = np.empty(int(sizes.sum()))
-    starts = []
-    h0 = 0
-    for p, h, b in zip(valid, n_hyp, block, strict=True):
-        a, n = corr_base[p], n_corr[p]
-        np.matmul(coef[h0 : h0 + h], feat[a : a + n].T, out=d2[b : b + h * n].reshape(h, n))
-        local = seg_off[seg_base[p] : seg_base[p] + n_cand[p]] - a
-        starts.append((b + n * np.arange(h)[:, None] + local[None, :]).reshape(-1))
-        h0 += h
-    near2 = np.maximum(np.minimum.reduceat(d2, np.concatenate(starts)), 0.0)  # per (hyp, query node)
+    hyp_base = _exclusive_cumsum(n_hyp)
+    near2 = []  # per (hypothesis, query node): the nearest same-class match node, squared
+    bounds = np.flatnonzero(np.diff(np.cumsum(sizes) // _MAX_SCORES)) + 1  # memory: pairs in groups
+    for group in np.split(np.arange(len(valid)), bounds):
+        block = _exclusive_cumsum(sizes[group])
+        d2 = np.empty(int(sizes[group].sum()))
+        starts = []
+        for v, b in zip(group, block, strict=True):
+            p, h0, h = valid[v], hyp_base[v], n_hyp[v]
+            a, n = corr_base[p], n_corr[p]
+            np.matmul(coef[h0 : h0 + h], feat[a : a + n].T, out=d2[b : b + h * n].reshape(h, n))
+            local = seg_off[seg_base[p] : seg_base[p] + n_cand[p]] - a
+            starts.append((b + n * np.arange(h)[:, None] + local[None, :]).reshape(-1))
+        near2.append(np.minimum.reduceat(d2, np.concatenate(starts)))
+    near2 = np.maximum(np.concatenate(near2), 0.0)
     inl = near2 < inlier_m * inlier_m
     hyp_off = _exclusive_cumsum(np.repeat(n_cand[valid], n_hyp))
     counts = np.add.reduceat(inl, hyp_off, dtype=np.int64)

@@ -210,6 +210,20 @@ def test_a_pair_does_not_depend_on_its_batch() -> None:
             assert np.array_equal(other.T_query_match, whole[k].T_query_match, equal_nan=True)
 
 
+def test_memory_bound_splits_the_scoring_without_changing_results(monkeypatch) -> None:
+    import sgpr_logs.geometry_check as gc
+
+    rng = np.random.default_rng(4)
+    query = _random_graph(rng, 40, 6)
+    matches = _match_set(rng, query, 12)
+    seeds = [(0, 2, m) for m in range(12)]
+    whole = estimate_relative_poses(query, matches, seeds)
+    monkeypatch.setattr(gc, "_MAX_SCORES", 1000)  # about one pair per pass
+    for a, b in zip(whole, estimate_relative_poses(query, matches, seeds), strict=True):
+        assert (a.ok, a.inliers) == (b.ok, b.inliers)
+        assert np.array_equal(a.T_query_match, b.T_query_match, equal_nan=True)
+
+
 def test_batched_3d_mode_and_empty_batches() -> None:
     rng = np.random.default_rng(2)
     cls, xq = _scene(40)
