@@ -645,6 +645,10 @@ def run_detection(
         table = decide(rows, cfg.threshold, travelled, cfg.nms_radius_m, ok)
     candidates = _candidate_frame(table, stamps, pose, inliers, residual)
     keyframes = kfs.frame()
+    if verified_best is not None:
+        # Each query's best match after the check, so `evaluate` can redo the verified protocol.
+        keyframes["verified_match"] = verified_best[0].astype(np.int64)
+        keyframes["verified_confidence"] = verified_best[1]
 
     evaluation = None
     report = None
@@ -843,7 +847,8 @@ def evaluate_results(
 ) -> dict:
     """Re-evaluate a results folder (keyframes.csv, embeddings.npy, config.yaml) without detection.
 
-    Ground truth from `gt_file`, else the gt_* columns that detect wrote into keyframes.csv.
+    Ground truth from `gt_file`, else the gt_* columns that detect wrote into keyframes.csv. The
+    verified protocol uses the best verified match per keyframe that detect wrote there.
     """
     from sgpr_logs.evaluation import PairAccumulator, Window, evaluate
     from sgpr_logs.writers.csv_tables import read_candidates
@@ -882,6 +887,12 @@ def evaluate_results(
     pairs = PairAccumulator(gt[:, :3, 3], stamps, window)
     matches = _search(model, E, stamps, travelled, cfg, pairs)
     best, best_score = matches.best_per_query(len(E))
+    verified = None
+    if {"verified_match", "verified_confidence"} <= set(keyframes.columns):
+        verified = (
+            keyframes["verified_match"].to_numpy(np.int64),
+            keyframes["verified_confidence"].to_numpy(np.float64),
+        )
     report = evaluate(
         best,
         best_score,
@@ -893,6 +904,7 @@ def evaluate_results(
         candidates=read_candidates(d / "loop_candidates.csv"),
         threshold=cfg.threshold,
         cover_m=max(cfg.nms_radius_m, 1.0),
+        verified=verified,
     )
     if write:
         report.write(d / "evaluation", cfg.threshold)

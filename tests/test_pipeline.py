@@ -319,6 +319,10 @@ def test_evaluate_results_folder_reproduces_the_summary(
     assert (out / "evaluation" / "summary.json").is_file()
     assert again["retrieval"]["f1_max"] == pytest.approx(first["retrieval"]["f1_max"])
     assert again["pair"]["positives"] == first["pair"]["positives"]
+    # The verified protocol too, from the best verified match per keyframe in keyframes.csv.
+    assert "retrieval_verified" in first
+    for key in ("f1_max", "precision_at_f1_max", "recall_at_f1_max", "average_precision"):
+        assert again["retrieval_verified"][key] == pytest.approx(first["retrieval_verified"][key], abs=1e-9)
     # A TUM ground-truth file gives the same figures.
     kf = pd.read_csv(out / "keyframes.csv")
     tum = tmp_path / "gt.txt"

@@ -128,6 +128,8 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
     again = json.loads((out / "evaluation" / "summary.json").read_text())
     assert again["retrieval"]["f1_max"] == summary["retrieval"]["f1_max"]
     assert again["pair"] == summary["pair"]
+    assert again["retrieval_verified"]["f1_max"] == pytest.approx(summary["retrieval_verified"]["f1_max"])
+    assert "verified" in res.output
     g = read_g2o(out / "posegraph.g2o")
     assert len(g.vertices) == len(kf)
     assert len(g.edges) == len(kf) - 1 + int(cand["accepted"].sum())

@@ -199,7 +199,8 @@ def test_namespaced_tf_pose_topic_reads_it_and_its_static_sibling(tmp_path):
 
 def _delayed(msgs: list[Msg], topics: set[str], delay_ns: int) -> list[Msg]:
     """The same messages with some topics received `delay_ns` late (header stamps unchanged)."""
-    return [Msg(m.topic, m.msgtype, m.log_time_ns + delay_ns, m.msg) if m.topic in topics else m for m in msgs]
+    late = [Msg(m.topic, m.msgtype, m.log_time_ns + delay_ns, m.msg) for m in msgs]
+    return [d if m.topic in topics else m for m, d in zip(msgs, late, strict=True)]
 
 
 @pytest.mark.parametrize("fmt", ["mcap-zstd", "ros1"])

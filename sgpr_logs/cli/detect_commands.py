@@ -309,11 +309,12 @@ def evaluate(
     table = Table(title=f"evaluation of {results_dir}", title_justify="left")
     for col in ("protocol", "F1-max", "precision", "recall", "threshold", "R@100%P", "AP", "positives"):
         table.add_column(col, justify="right")
-    for proto in ("retrieval", "pair"):
+    names = {"retrieval_verified": "verified", "retrieval": "SG-PR only", "pair": "pairs"}
+    for proto, name in names.items():
         m = summary.get(proto)
         if m:
             table.add_row(
-                proto,
+                name,
                 f"{m['f1_max']:.3f}",
                 f"{m['precision_at_f1_max']:.3f}",
                 f"{m['recall_at_f1_max']:.3f}",

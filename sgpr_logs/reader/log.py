@@ -173,7 +173,7 @@ class Log:
         pairing of `scans`)."""
         roles = self.roles
         if roles.label_topic:
-            raise SgprError("a label topic needs scans(), not the interleaved stream", topic=roles.label_topic)
+            raise SgprError("a label topic needs scans(), not this stream", topic=roles.label_topic)
         cloud_topic = roles.cloud_topic
         use_log = self.options.stamp_source == "log"
         types = self.topics()

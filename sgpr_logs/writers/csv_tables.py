@@ -43,6 +43,7 @@ KEYFRAME_COLUMNS = [
     "points",
 ]
 GT_COLUMNS = ["gt_x", "gt_y", "gt_z", "gt_qx", "gt_qy", "gt_qz", "gt_qw"]
+VERIFIED_COLUMNS = ["verified_match", "verified_confidence"]  # with the geometric check
 
 FORMATS = {
     "score": "%.9f",
@@ -55,6 +56,7 @@ FORMATS = {
     "qz": "%.9f",
     "qw": "%.9f",
     **{c: ("%.9f" if c.startswith("gt_q") else "%.6f") for c in GT_COLUMNS},
+    "verified_confidence": "%.9f",
 }
 
 
@@ -98,7 +100,7 @@ def write_candidates(path: str | Path, candidates: pd.DataFrame) -> Path:
 
 
 def write_keyframes(path: str | Path, keyframes: pd.DataFrame) -> Path:
-    cols = KEYFRAME_COLUMNS + [c for c in GT_COLUMNS if c in keyframes.columns]
+    cols = KEYFRAME_COLUMNS + [c for c in GT_COLUMNS + VERIFIED_COLUMNS if c in keyframes.columns]
     return write_csv(path, keyframes[cols])
 
 
