@@ -8,6 +8,7 @@ rosbags, the mcap writers); one chunk at a time is held in memory.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -21,6 +22,29 @@ log = logging.getLogger(__name__)
 _ENCODINGS = {"cdr": "cdr", "ros1": "ros1"}
 
 
+@functools.lru_cache(maxsize=64)
+def _schema_store(encoding: str, msgtype: str, schema_encoding: str, text: str):
+    """A type store with one schema's types. Cached per process (by the schema text), so the
+    deserializers rosbags generates for it are compiled once however many logs are opened."""
+    from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+    if not text.strip():
+        return get_typestore(Stores.ROS2_HUMBLE if encoding == "cdr" else Stores.ROS1_NOETIC)
+    if schema_encoding == "ros2idl":
+        types = {}
+        sep = "=" * 80 + "\n"
+        for part in text.split(sep):
+            if part.startswith("IDL: "):
+                part = part.split("\n", 1)[1]
+            if part.strip():
+                types.update(get_types_from_idl(part))
+    else:
+        types = get_types_from_msg(text, msgtype)
+    store = get_typestore(Stores.EMPTY)
+    store.register({k: v for k, v in types.items() if k not in store.fielddefs})
+    return store
+
+
 class McapContainer:
     """One or more MCAP files read in order (a split ROS 2 bag has several)."""
 
@@ -29,7 +53,7 @@ class McapContainer:
         self.verify_crc = verify_crc
         self.kind = kind
         self.path = path
-        self._typestores: dict[str, object] = {}
+        self._stores: dict[tuple[str, str], object] = {}  # (encoding, msgtype) -> type store
         self._known: dict[str, set[str]] = {"cdr": set(), "ros1": set()}
         self._warned: set[Path] = set()
         self._topics: dict[str, TopicInfo] | None = None
@@ -214,49 +238,19 @@ class McapContainer:
 
     # -- decoding --------------------------------------------------------------------------
 
-    def _store(self, encoding: str):
-        store = self._typestores.get(encoding)
-        if store is None:
-            from rosbags.typesys import Stores, get_typestore
-
-            store = get_typestore(Stores.EMPTY)
-            self._typestores[encoding] = store
-        return store
-
     def _register(self, schema, msgtype: str, encoding: str) -> None:
-        """Add the types a schema defines; an empty schema falls back to the default ROS types."""
+        """The type store of a message type, from its channel's schema (the first schema seen for
+        a type wins); an empty schema falls back to the default ROS types."""
         if msgtype in self._known[encoding]:
             return
-        from rosbags.typesys import (
-            Stores,
-            TypesysError,
-            get_types_from_idl,
-            get_types_from_msg,
-            get_typestore,
-        )
+        self._known[encoding].add(msgtype)
+        from rosbags.typesys import TypesysError
 
-        store = self._store(encoding)
         text = bytes(schema.data).decode("utf-8", errors="replace")
         try:
-            if not text.strip():
-                default = get_typestore(Stores.ROS2_HUMBLE if encoding == "cdr" else Stores.ROS1_NOETIC)
-                types = dict(default.fielddefs)
-            elif schema.encoding == "ros2idl":
-                types = {}
-                sep = "=" * 80 + "\n"
-                for part in text.split(sep):
-                    if part.startswith("IDL: "):
-                        part = part.split("\n", 1)[1]
-                    if part.strip():
-                        types.update(get_types_from_idl(part))
-            else:
-                types = get_types_from_msg(text, msgtype)
-            new = {k: v for k, v in types.items() if k not in store.fielddefs}
-            if new:
-                store.register(new)
+            self._stores[(encoding, msgtype)] = _schema_store(encoding, msgtype, schema.encoding, text)
         except (TypesysError, ValueError, KeyError) as exc:
             log.warning("%s: cannot parse the schema of %s (%s)", self.path, msgtype, exc)
-        self._known[encoding].add(msgtype)
 
     def decode(self, raw: RawMessage) -> object:
         from rosbags.serde import SerdeError
@@ -275,8 +269,8 @@ class McapContainer:
                 path=self.path,
                 topic=raw.topic,
             )
-        store = self._store(raw.encoding)
-        if raw.msgtype not in store.fielddefs:
+        store = self._stores.get((raw.encoding, raw.msgtype))
+        if store is None or raw.msgtype not in store.fielddefs:
             raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
         try:
             if raw.encoding == "cdr":

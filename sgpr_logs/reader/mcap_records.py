@@ -1,15 +1,19 @@
 """A zero-copy MCAP record scanner: schemas, channels and messages in file order.
 
 The `mcap` package's stream reader copies every message twice (chunk stream, then record);
-for 4 MB LiDAR clouds that costs as much as reading the file. Here a chunk is read (or
-decompressed) once and its messages are memoryview slices of that buffer. Anything that does
-not parse (a short read, a length past the end, a bad zstd frame, a CRC mismatch when asked)
-raises McapDamageError with the offset of the last whole record.
+for 4 MB LiDAR clouds that costs as much as reading the file. Here a large record (a chunk) is
+memory-mapped, not read: an uncompressed chunk's messages are memoryview slices of the page
+cache itself (no copy at all), a compressed one is decompressed straight from the map. Each map
+covers one record and goes when the last message view of it goes, so memory stays bounded.
+Anything that does not parse (a short read, a length past the end, a bad zstd frame, a CRC
+mismatch when asked) raises McapDamageError with the offset of the last whole record.
 """
 
 from __future__ import annotations
 
 import functools
+import io
+import mmap
 import os
 import struct
 import zlib
@@ -32,6 +36,9 @@ _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _MSG = struct.Struct("<HIQQ")
 _CHUNK = struct.Struct("<QQQI")
+MAP_MIN = 1 << 20  # records at least this large are mapped rather than read
+# Map and fault the pages in at once (in the read-ahead thread), so the decoder never page-faults.
+_MAP_FLAGS = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
 
 
 class McapDamageError(Exception):
@@ -151,6 +158,18 @@ def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
     return out
 
 
+def _mapped(fh: BinaryIO, start: int, length: int) -> memoryview | None:
+    """Bytes [start, start + length) of the file as a read-only map (None where mapping fails:
+    then the caller reads them); the file position moves past them as a read would."""
+    base = start - start % mmap.ALLOCATIONGRANULARITY
+    try:
+        m = mmap.mmap(fh.fileno(), start + length - base, flags=_MAP_FLAGS, prot=mmap.PROT_READ, offset=base)
+    except (OSError, ValueError, io.UnsupportedOperation):
+        return None
+    fh.seek(start + length)
+    return memoryview(m)[start - base :]
+
+
 def scan_records(fh: BinaryIO, verify_crc: bool = False) -> Iterator:
     """Schema, Channel, Message and DataEnd records in file order; McapDamageError where parsing stops."""
     for batch in scan_batches(fh, verify_crc):
@@ -171,10 +190,15 @@ def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
             raise McapDamageError(good, "the file ends inside a record header")
         op, length = _OP_LEN.unpack(head)
         if op in (OP_CHUNK, OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):
-            body = fh.read(length)
-            if len(body) < length:
-                raise McapDamageError(good, f"the file ends inside a record of {length} bytes")
-            view = memoryview(body)
+            start = good + _OP_LEN.size
+            if start + length > size:  # a file still being written may have grown since
+                size = os.fstat(fh.fileno()).st_size
+            view = _mapped(fh, start, length) if length >= MAP_MIN and start + length <= size else None
+            if view is None:
+                body = fh.read(length)
+                if len(body) < length:
+                    raise McapDamageError(good, f"the file ends inside a record of {length} bytes")
+                view = memoryview(body)
             try:
                 if op == OP_CHUNK:
                     batch = _chunk_records(view, verify_crc)

@@ -178,31 +178,11 @@ def _labels_of(records: np.ndarray, name: str) -> np.ndarray:
     return values
 
 
-def decode_pointcloud2(
-    msg,
-    label_field: str | None = DEFAULT_LABEL_FIELD,
-    require_label: bool = False,
-    labels: np.ndarray | None = None,
-) -> DecodedCloud:
-    """Finite xyz rows and their labels: from `label_field` when the cloud has it, or `labels`
-    given per raw point (a label topic); non-finite rows are dropped from both."""
-    by_name: dict[str, CloudField] = {}
-    for f in cloud_fields(msg):
-        by_name.setdefault(f.name, f)
-    missing = [c for c in ("x", "y", "z") if c not in by_name]
-    if missing:
-        raise MessageDecodeError(f"PointCloud2 has no field {', '.join(missing)} (fields: {sorted(by_name)})")
-    use_label = labels is None and label_field is not None and label_field in by_name
-    if require_label and not use_label:
-        raise LabelError(
-            f"the cloud has no field {label_field!r} (fields: {', '.join(sorted(by_name))})",
-            option="--label-field",
-        )
-    buf, n = _point_bytes(msg)
-    lab_src = _label_source(msg, by_name, buf, n, label_field) if use_label else labels
-    if lab_src is not None and lab_src.shape[0] != n:
-        raise LabelError(f"{lab_src.shape[0]} labels for a cloud of {n} points")
-    src, raw_f4 = _xyz_source(msg, by_name, buf, n)
+def _finite_rows(
+    src: np.ndarray, raw_f4: bool, lab_src: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """float32 (K, 3) finite rows of `src` and the uint32 labels of the same rows."""
+    n = src.shape[0]
     # Block by block (BLOCK points stay in L2 while each is gathered, checked and compacted) into
     # preallocated outputs: every point is read from the message once and written once, and a
     # block without bad rows (nearly all of them) is not compacted at all. NaN and inf propagate
@@ -235,12 +215,53 @@ def decode_pointcloud2(
             if out_labels is not None:
                 out_labels[kept : kept + good] = lab_src[start:stop][ok]
             kept += good
-    xyz = rows[:kept] if kept == n else rows[:kept].copy()
+    # Shrink in place (a realloc, no copy) so the scan neither copies nor keeps the dropped rows;
+    # numpy refuses while any view of the array lives, and then it is copied.
+    del flat, dst
+    block = None  # the last view of `rows`
+    if kept < n:
+        try:
+            rows.resize((kept, 3))
+        except ValueError:
+            rows = rows[:kept].copy()
+        if out_labels is not None:
+            try:
+                out_labels.resize(kept)
+            except ValueError:
+                out_labels = out_labels[:kept].copy()
+    return rows, out_labels
+
+
+def decode_pointcloud2(
+    msg,
+    label_field: str | None = DEFAULT_LABEL_FIELD,
+    require_label: bool = False,
+    labels: np.ndarray | None = None,
+) -> DecodedCloud:
+    """Finite xyz rows and their labels: from `label_field` when the cloud has it, or `labels`
+    given per raw point (a label topic); non-finite rows are dropped from both."""
+    by_name: dict[str, CloudField] = {}
+    for f in cloud_fields(msg):
+        by_name.setdefault(f.name, f)
+    missing = [c for c in ("x", "y", "z") if c not in by_name]
+    if missing:
+        raise MessageDecodeError(f"PointCloud2 has no field {', '.join(missing)} (fields: {sorted(by_name)})")
+    use_label = labels is None and label_field is not None and label_field in by_name
+    if require_label and not use_label:
+        raise LabelError(
+            f"the cloud has no field {label_field!r} (fields: {', '.join(sorted(by_name))})",
+            option="--label-field",
+        )
+    buf, n = _point_bytes(msg)
+    lab_src = _label_source(msg, by_name, buf, n, label_field) if use_label else labels
+    if lab_src is not None and lab_src.shape[0] != n:
+        raise LabelError(f"{lab_src.shape[0]} labels for a cloud of {n} points")
+    src, raw_f4 = _xyz_source(msg, by_name, buf, n)
+    xyz, out_labels = _finite_rows(src, raw_f4, lab_src)
+    kept = xyz.shape[0]
     origin = getattr(msg, "origin", None)  # foxglove.PointCloud: points relative to a pose in the frame
     if origin is not None and kept:
         xyz = (xyz.astype(np.float64) @ origin[:3, :3].T + origin[:3, 3]).astype(np.float32)
-    if out_labels is not None and kept != n:
-        out_labels = out_labels[:kept].copy()
     return DecodedCloud(xyz, out_labels, n - kept, str(msg.header.frame_id).lstrip("/"), header_stamp_ns(msg))
 
 
