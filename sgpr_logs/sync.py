@@ -1,14 +1,16 @@
 """The pose of the LiDAR at each scan stamp: pose streams, TF chains and static extrinsics.
 
-Pose and TF samples are small, so one pass gathers them into arrays (about 60 bytes a sample);
-clouds are then streamed one at a time. A pose is interpolated between its two neighbouring
-samples (linear translation, scipy Slerp rotation); a scan outside a stream's time range by more
-than `ReadOptions.pose_tolerance_s` is skipped with a warning, never extrapolated.
+The log is read once: pose and TF samples are kept in growing arrays (about 60 bytes a sample)
+while each cloud waits, undecoded, until the pose streams have passed its stamp. A pose is
+interpolated between its two neighbouring samples (linear translation, slerp rotation); a scan
+outside a stream's time range by more than `ReadOptions.pose_tolerance_s` is skipped with a
+warning, never extrapolated.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -21,11 +23,40 @@ from sgpr_logs.records import PosedScan, PoseSample, Scan
 log = logging.getLogger(__name__)
 
 
-def _matrix(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+def _rotation(q) -> np.ndarray:
+    """The rotation matrix of a quaternion (x, y, z, w), normalised first as scipy does; plain
+    arithmetic, because scipy's Rotation costs ~50 us a call and every scan needs several."""
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
+
+def _slerp(qa, qb, w: float) -> np.ndarray:
+    """Unit quaternion a fraction `w` of the way from qa to qb along the shorter arc (the
+    rotation scipy's Slerp gives on that interval)."""
+    a = np.asarray(qa, dtype=np.float64) / np.linalg.norm(qa)
+    b = np.asarray(qb, dtype=np.float64) / np.linalg.norm(qb)
+    d = float(a @ b)
+    if d < 0.0:
+        b, d = -b, -d
+    if d > 0.9999999:
+        q = a + w * (b - a)
+    else:
+        theta = math.acos(d)
+        q = (math.sin((1.0 - w) * theta) * a + math.sin(w * theta) * b) / math.sin(theta)
+    return q / np.linalg.norm(q)
+
+
+def _matrix(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     m = np.eye(4)
-    m[:3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
+    m[:3, :3] = _rotation(quat_xyzw)
     m[:3, 3] = translation
     return m
 
@@ -152,16 +183,12 @@ class PoseTrack:
             if stamp_ns - stamps[-1] > tolerance_ns:
                 return None
             return _matrix(v[self._n - 1, :3], v[self._n - 1, 3:])
-        from scipy.spatial.transform import Rotation
-
         i = int(np.searchsorted(stamps, stamp_ns, side="right"))
         t_a, t_b = stamps[i - 1], stamps[i]
         w = float(stamp_ns - t_a) / float(t_b - t_a)
         T = np.eye(4)
         T[:3, 3] = (1.0 - w) * v[i - 1, :3] + w * v[i, :3]
-        r = Rotation.from_quat(v[i - 1 : i + 1, 3:])
-        step = (r[0].inv() * r[1]).as_rotvec()
-        T[:3, :3] = (r[0] * Rotation.from_rotvec(w * step)).as_matrix()
+        T[:3, :3] = _rotation(_slerp(v[i - 1, 3:], v[i, 3:], w))
         return T
 
 

@@ -276,3 +276,20 @@ def test_pose_samples_later_than_the_cloud_window_warn(tmp_path, monkeypatch, ca
         out = list(posed_scans(log))
     assert 0 < len(out) < 8
     assert "run more than 2 clouds behind the clouds" in caplog.text
+
+
+def test_pose_track_slerp_and_matrices_equal_scipy():
+    from scipy.spatial.transform import Rotation, Slerp
+
+    rng = np.random.default_rng(3)
+    stamps = np.sort(rng.choice(10_000_000, size=40, replace=False)).astype(np.int64)
+    rots = Rotation.random(40, random_state=4)
+    quats = rots.as_quat() * rng.choice([-1.0, 1.0], size=(40, 1)) * 1.7  # any sign, not unit
+    quats[5] = quats[4] * -1.0001  # neighbours (nearly) the same rotation: the short-arc branch
+    tr = PoseTrack("a", "b", stamps, rng.normal(size=(40, 3)), quats)
+    ref = Slerp(stamps * 1e-9, Rotation.from_quat(quats))
+    for t in rng.integers(stamps[0], stamps[-1], size=200):
+        np.testing.assert_allclose(tr.at(int(t), 0)[:3, :3], ref(t * 1e-9).as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(
+        tr.at(int(stamps[7]), 0)[:3, :3], Rotation.from_quat(quats[7]).as_matrix(), atol=1e-12
+    )
