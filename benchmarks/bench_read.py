@@ -1,12 +1,18 @@
 """How fast the reader decodes LiDAR clouds, beside merely reading (and decompressing) the file.
 
 Makes a 64-beam log itself (1875 columns = 120,000 points a scan, point_step 32 with x, y, z,
-intensity, time, label, ring and padding) in a temporary folder as MCAP uncompressed, MCAP zstd
-and a ROS 1 bag, then for each prints:
-  raw      seconds to read the file's bytes (page cache warm, best of 5)
-  +decomp  for zstd: seconds to read and decompress every chunk
-  decode   seconds for `open_log(path).scans()` to yield every Scan (xyz + labels), best of 5
-  ratio    decode / (raw + decompression); the target is < 1.5
+intensity, time, label, ring and padding; about 3 % no-return NaN rows) in a temporary folder as
+MCAP uncompressed, MCAP zstd (4 MB chunks) and a ROS 1 bag, then for each prints:
+  raw      seconds to read the file's bytes (8 MB reads, page cache warm)
+  +decomp  MCAP zstd: seconds to read every record and decompress every chunk with the same
+           zstandard library the reader uses (one thread, nothing parsed); others: = raw
+  decode   seconds (wall) for `open_log(path).scans()` to yield every Scan (finite xyz float32 +
+           uint32 labels), including opening the log; MCAP chunks are read and decompressed by a
+           read-ahead thread while the caller decodes, so on a free second core decode can overlap
+  cpu      CPU seconds of that decode, all threads (on a loaded machine wall time approaches this)
+  ratio    decode / +decomp (the floor: raw + decompression); the target is < 1.5
+Each figure is the best of 5 interleaved runs; a first untimed decode warms the page cache and the
+per-process type-store cache. The machine may be shared: compare ratios within one run.
 
     python benchmarks/bench_read.py [--scans 50] [--keep DIR]
 """
@@ -171,6 +177,13 @@ def decode_all(path: Path) -> tuple[int, int]:
     return n, points
 
 
+def timed_decode(path: Path) -> tuple[float, float]:
+    """Wall and CPU (all threads) seconds of one decode_all."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    decode_all(path)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scans", type=int, default=50)
@@ -185,24 +198,26 @@ def main() -> None:
         print(f"made {args.scans} scans x {BEAMS * COLUMNS} points (point_step 32) in {took:.1f} s")
         payload_mb = args.scans * BEAMS * COLUMNS * 32 / 1e6
         print(
-            f"{'format':<10} {'file MB':>8} {'raw s':>7} {'+decomp s':>9} {'decode s':>8} "
+            f"{'format':<10} {'file MB':>8} {'raw s':>7} {'+decomp s':>9} {'decode s':>8} {'cpu s':>6} "
             f"{'scans/s':>8} {'MB/s':>7} {'ratio':>6}"
         )
         for name, path in paths.items():
             size_mb = path.stat().st_size / 1e6
-            n, points = decode_all(path)  # warms caches and the type store
+            n, points = decode_all(path)  # warms the page cache and the type store
             assert n == args.scans
             # Interleaved runs, best of each: the machine is shared, so load hits all alike.
-            raws, floors, decs = [], [], []
+            raws, floors, decs, cpus = [], [], [], []
             for _ in range(5):
                 raws.append(best(lambda p=path: read_bytes(p), 1))
                 floors.append(
                     best(lambda p=path: read_and_decompress(p), 1) if name == "mcap-zstd" else raws[-1]
                 )
-                decs.append(best(lambda p=path: decode_all(p), 1))
-            raw, floor, dec = min(raws), min(floors), min(decs)
+                wall, cpu = timed_decode(path)
+                decs.append(wall)
+                cpus.append(cpu)
+            raw, floor, dec, cpu = min(raws), min(floors), min(decs), min(cpus)
             print(
-                f"{name:<10} {size_mb:8.1f} {raw:7.3f} {floor:9.3f} {dec:8.3f} {n / dec:8.1f} "
+                f"{name:<10} {size_mb:8.1f} {raw:7.3f} {floor:9.3f} {dec:8.3f} {cpu:6.3f} {n / dec:8.1f} "
                 f"{payload_mb / dec:7.0f} {dec / floor:6.2f}"
             )
         load = os.getloadavg()[0]

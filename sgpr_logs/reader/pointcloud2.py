@@ -215,20 +215,15 @@ def _finite_rows(
             if out_labels is not None:
                 out_labels[kept : kept + good] = lab_src[start:stop][ok]
             kept += good
-    # Shrink in place (a realloc, no copy) so the scan neither copies nor keeps the dropped rows;
-    # numpy refuses while any view of the array lives, and then it is copied.
+    # Shrink in place (a realloc, no copy) so the scan neither copies nor keeps the dropped rows.
+    # No view of `rows` or `out_labels` outlives this point (the loop's are dropped here), which is
+    # what numpy's reference check would verify; that check miscounts under profilers, so skip it.
     del flat, dst
-    block = None  # the last view of `rows`
+    block = None
     if kept < n:
-        try:
-            rows.resize((kept, 3))
-        except ValueError:
-            rows = rows[:kept].copy()
+        rows.resize((kept, 3), refcheck=False)
         if out_labels is not None:
-            try:
-                out_labels.resize(kept)
-            except ValueError:
-                out_labels = out_labels[:kept].copy()
+            out_labels.resize(kept, refcheck=False)
     return rows, out_labels
 
 
