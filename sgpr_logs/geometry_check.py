@@ -15,6 +15,7 @@ import numpy as np
 
 _CHUNK = 256  # hypotheses scored per array pass (bounds memory at ~_CHUNK x 100 x 100 floats)
 _MAX_SCORES = 1 << 21  # (hypothesis, correspondence) distances per batched pass: 16 MB
+_TIE_M2 = 1e-7  # m^2: costs closer than this are rescored exactly (expanded squares lose ~1e-10)
 
 
 @dataclass(frozen=True)
@@ -212,6 +213,30 @@ def _segment_argmin(d: np.ndarray, seg_off: np.ndarray, seg_len: np.ndarray) -> 
     return low, np.minimum.reduceat(at, seg_off)
 
 
+def _break_near_ties(
+    best: np.ndarray,
+    counts: np.ndarray,
+    cost: np.ndarray,
+    hyp_pair: np.ndarray,
+    params: np.ndarray,
+    need: int,
+    rescore,
+) -> np.ndarray:
+    """Re-pick a pair's best hypothesis where distinct poses tie within the rounding of the
+    expanded distances: two inliers fit equally well either way round (poses 180 degrees apart),
+    and only the single-pair check's own arithmetic tells which one it would keep. Equal poses
+    (the same sample drawn twice) need no re-pick: any of them refines to the same result."""
+    lead = best[hyp_pair]
+    tied = (counts == counts[lead]) & (cost <= cost[lead] + _TIE_M2) & (counts[lead] >= need)
+    distinct = tied & (np.abs(params - params[lead]).max(axis=1) > 1e-9)
+    best = best.copy()
+    for v in np.unique(hyp_pair[distinct]):
+        cand = np.flatnonzero(tied & (hyp_pair == v))  # in draw order
+        n_in, cost_v = rescore(int(v), cand)
+        best[v] = cand[np.lexsort((np.arange(len(cand)), cost_v, -n_in))[0]]
+    return best
+
+
 def estimate_relative_poses(
     query_graph,
     match_graphs,
@@ -263,6 +288,7 @@ def estimate_relative_poses(
     )
     P, kq = len(match_graphs), len(cq)
     km = np.array([len(c) for c in cms], dtype=np.int64)
+    moff = _exclusive_cumsum(km)  # first row of each match graph in `xm`
     pq, pm = xq[:, :2], xm[:, :2]
 
     # Same-class correspondences of every pair, grouped by (pair, query node), match nodes ascending:
@@ -374,10 +400,20 @@ def estimate_relative_poses(
     hyp_off = _exclusive_cumsum(np.repeat(n_cand[valid], n_hyp))
     counts = np.add.reduceat(inl, hyp_off, dtype=np.int64)
     cost = np.add.reduceat(np.where(inl, near2, 0.0), hyp_off)
+
+    def rescore(v: int, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inlier counts and costs of pair `v`'s hypotheses `cand` as the single-pair check scores them."""
+        p = valid[v]
+        moved = np.einsum("hij,mj->hmi", rot[cand], pm[moff[p] : moff[p] + km[p]]) + t[cand][:, None, :]
+        dist, _ = _nearest_same_class(pq, cq, moved, cms[p])
+        inl = dist < inlier_m
+        return inl.sum(axis=1), np.where(inl, dist**2, 0.0).sum(axis=1)
+
     # Most inliers; ties broken by the smaller squared error, then by draw order.
     hyp_pair = np.repeat(np.arange(len(valid)), n_hyp)
     order = np.lexsort((np.arange(len(counts)), cost, -counts, hyp_pair))
-    best = order[_exclusive_cumsum(n_hyp)]
+    best = order[hyp_base]
+    best = _break_near_ties(best, counts, cost, hyp_pair, np.stack([c, s, tx, ty], axis=1), need, rescore)
     c, s, tx, ty = c[best], s[best], tx[best], ty[best]
 
     # Refine all pairs together: re-associate, closed-form 2D Kabsch on the inliers, three times.

@@ -210,6 +210,41 @@ def test_a_pair_does_not_depend_on_its_batch() -> None:
             assert np.array_equal(other.T_query_match, whole[k].T_query_match, equal_nan=True)
 
 
+def _two_point_ties(n_cases: int):
+    """Places where only two same-class nodes can agree, about equally far apart in both graphs:
+    the pose and its turn by 180 degrees about their midpoint fit exactly equally well."""
+    for case in range(n_cases):
+        rng = np.random.default_rng(case)
+        xq = np.c_[rng.uniform(-30, 30, (8, 2)), rng.uniform(-1, 2, 8)]
+        xm = np.c_[rng.uniform(-30, 30, (8, 2)), rng.uniform(-1, 2, 8)]
+        cq = np.r_[0, 0, rng.integers(1, 4, 6)]
+        cm = np.r_[0, 0, cq[2:5], rng.integers(4, 6, 3)]
+        gap = np.linalg.norm(xq[0, :2] - xq[1, :2]) + rng.uniform(-0.5, 0.5)
+        ang = rng.uniform(0, 2 * np.pi)
+        xm[1, :2] = xm[0, :2] + gap * np.array([np.cos(ang), np.sin(ang)])
+        yield G(cq, xq), G(cm, xm), case
+
+
+def test_exact_ties_are_broken_as_the_single_pair_check_breaks_them(monkeypatch) -> None:
+    import sgpr_logs.geometry_check as gc
+
+    def differing() -> int:
+        n = 0
+        for query, match, case in _two_point_ties(15):
+            seeds = [(case, k) for k in range(6)]
+            batched = estimate_relative_poses(query, [match] * 6, seeds, min_inliers=2)
+            for seed, b in zip(seeds, batched, strict=True):
+                a = estimate_relative_pose(query, match, min_inliers=2, seed=seed)
+                n += (a.ok, a.inliers) != (b.ok, b.inliers) or not np.allclose(
+                    a.T_query_match, b.T_query_match, atol=1e-9, equal_nan=True
+                )
+        return n
+
+    assert differing() == 0
+    monkeypatch.setattr(gc, "_TIE_M2", 0.0)  # no exact rescoring: rounding alone picks the pose
+    assert differing() > 0  # so these are real ties
+
+
 def test_memory_bound_splits_the_scoring_without_changing_results(monkeypatch) -> None:
     import sgpr_logs.geometry_check as gc
 
