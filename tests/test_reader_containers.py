@@ -99,8 +99,35 @@ def test_mcap_with_empty_schemas_uses_default_types(tmp_path, sim):
     assert len(scans) == 6 and scans[0].num_points == 300
 
 
+@pytest.fixture(params=["mapped", "read"])
+def record_io(request, monkeypatch):
+    """MCAP records memory-mapped (every record, however small) or read into memory."""
+    from sgpr_logs.reader import mcap_records
+
+    monkeypatch.setattr(mcap_records, "MAP_MIN", 0 if request.param == "mapped" else 1 << 62)
+    return request.param
+
+
 @pytest.mark.parametrize("fmt", ["mcap", "mcap-zstd"])
-def test_truncated_mcap_reads_what_is_before_the_damage(tmp_path, fmt, caplog):
+def test_mapped_and_read_records_give_the_same_scans(tmp_path, fmt, monkeypatch):
+    from sgpr_logs.reader import mcap_records
+
+    msgs = sim_messages(n_scans=8, points=1500)
+    path = write_log(tmp_path / "log.mcap", fmt, msgs, chunk_size=32 * 1024)
+    got = {}
+    for mode, map_min in (("mapped", 0), ("read", 1 << 62)):
+        monkeypatch.setattr(mcap_records, "MAP_MIN", map_min)
+        with open_log(path) as log:
+            got[mode] = [(s.stamp_ns, s.xyz, s.labels) for s in log.scans()]
+    assert len(got["mapped"]) == len(got["read"]) == 8
+    for (sa, xa, la), (sb, xb, lb) in zip(got["mapped"], got["read"], strict=True):
+        assert sa == sb
+        np.testing.assert_array_equal(xa, xb)
+        np.testing.assert_array_equal(la, lb)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "mcap-zstd"])
+def test_truncated_mcap_reads_what_is_before_the_damage(tmp_path, fmt, caplog, record_io):
     msgs = sim_messages(n_scans=20, points=2000)
     path = write_log(tmp_path / "full.mcap", fmt, msgs, chunk_size=32 * 1024)
     data = path.read_bytes()
@@ -118,7 +145,7 @@ def test_truncated_mcap_reads_what_is_before_the_damage(tmp_path, fmt, caplog):
     assert caplog.text.count("truncated after byte") == 1  # once per file, not once per pass
 
 
-def test_damaged_mcap_chunk_stops_with_warning(tmp_path, caplog):
+def test_damaged_mcap_chunk_stops_with_warning(tmp_path, caplog, record_io):
     msgs = sim_messages(n_scans=20, points=2000)
     path = write_log(tmp_path / "full.mcap", "mcap-zstd", msgs, chunk_size=32 * 1024)
     data = bytearray(path.read_bytes())
