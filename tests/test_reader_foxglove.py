@@ -223,3 +223,18 @@ def test_malformed_messages(tmp_path, caplog):
     path = write_fox_mcap(tmp_path / "z.mcap", {"/c": [(T0, fox_message(T0, "f", no_z, stride=16))]})
     with open_log(path) as log, pytest.raises(MessageDecodeError, match="no field z"):
         list(log.scans())
+
+
+def test_protobuf_foxglove_cloud_is_a_clear_decode_error(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "pb.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        sid = w.register_schema("foxglove.PointCloud", "protobuf", b"\x00")
+        cid = w.register_channel("/c", "protobuf", sid)
+        w.add_message(cid, T0, b"\x00\x01", T0)
+        w.finish()
+    with open_log(path) as log, pytest.raises(MessageDecodeError, match=r"'protobuf'.*not supported"):
+        list(log.scans())
