@@ -6,7 +6,9 @@ memory-mapped, not read: an uncompressed chunk's messages are memoryview slices 
 cache itself (no copy at all), a compressed one is decompressed straight from the map. Each map
 covers one record and goes when the last message view of it goes, so memory stays bounded.
 Anything that does not parse (a short read, a length past the end, a bad zstd frame, a CRC
-mismatch when asked) raises McapDamageError with the offset of the last whole record.
+mismatch when asked) raises McapDamageError with the offset of the last whole record. (A file
+that another process truncates *while* it is being read would fault, SIGBUS, on mapped pages past
+its new end; recorders append to their files, they do not truncate them.)
 """
 
 from __future__ import annotations
@@ -38,7 +40,9 @@ _MSG = struct.Struct("<HIQQ")
 _CHUNK = struct.Struct("<QQQI")
 MAP_MIN = 1 << 20  # records at least this large are mapped rather than read
 # Map and fault the pages in at once (in the read-ahead thread), so the decoder never page-faults.
-_MAP_FLAGS = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+# Where the platform has no POSIX mmap flags (Windows), records are read instead.
+_MAP_FLAGS = getattr(mmap, "MAP_SHARED", 0) | getattr(mmap, "MAP_POPULATE", 0)
+_CAN_MAP = hasattr(mmap, "MAP_SHARED") and hasattr(mmap, "PROT_READ")
 
 
 class McapDamageError(Exception):
@@ -161,6 +165,8 @@ def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
 def _mapped(fh: BinaryIO, start: int, length: int) -> memoryview | None:
     """Bytes [start, start + length) of the file as a read-only map (None where mapping fails:
     then the caller reads them); the file position moves past them as a read would."""
+    if not _CAN_MAP:
+        return None
     base = start - start % mmap.ALLOCATIONGRANULARITY
     try:
         m = mmap.mmap(fh.fileno(), start + length - base, flags=_MAP_FLAGS, prot=mmap.PROT_READ, offset=base)
