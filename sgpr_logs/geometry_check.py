@@ -213,6 +213,143 @@ def _segment_argmin(d: np.ndarray, seg_off: np.ndarray, seg_len: np.ndarray) -> 
     return low, np.minimum.reduceat(at, seg_off)
 
 
+@dataclass(frozen=True)
+class _Batch:
+    """One query and its matches in the gravity frames, with their same-class correspondences.
+
+    A segment is a (pair, query node) with at least one match node of its class; its
+    correspondences are those match nodes in ascending row order: the class group the single-pair
+    check draws from and the candidates of its nearest search. Segments run pair by pair, query
+    node by query node, and correspondences segment by segment.
+    """
+
+    xq: np.ndarray  # (Kq, 3)
+    cq: np.ndarray
+    xm: np.ndarray  # (sum Km, 3): all match graphs, one after the other
+    cms: list[np.ndarray]
+    km: np.ndarray  # (P,) nodes per match graph
+    moff: np.ndarray  # (P,) first row of each match graph in `xm`
+    n_cand: np.ndarray  # (P,) segments per pair: query nodes whose class the match has
+    seg_base: np.ndarray  # (P,) first segment of each pair
+    seg_pair: np.ndarray  # per segment: its pair
+    seg_i: np.ndarray  # ... its query node
+    seg_len: np.ndarray  # ... its number of correspondences
+    seg_off: np.ndarray  # ... its first correspondence
+    corr_m: np.ndarray  # per correspondence: its match row in `xm`
+    corr_i: np.ndarray  # ... its query node
+    n_corr: np.ndarray  # (P,) correspondences per pair
+    corr_base: np.ndarray  # (P,) first correspondence of each pair
+
+    @staticmethod
+    def build(query_graph, match_graphs) -> _Batch:
+        cq = np.asarray(query_graph.classes, dtype=np.int64).reshape(-1)
+        xq = np.asarray(query_graph.centroids, dtype=np.float64).reshape(-1, 3) @ _gravity(query_graph).T
+        cms = [np.asarray(g.classes, dtype=np.int64).reshape(-1) for g in match_graphs]
+        xm = np.concatenate(
+            [np.asarray(g.centroids, dtype=np.float64).reshape(-1, 3) @ _gravity(g).T for g in match_graphs]
+        )
+        P, kq = len(match_graphs), len(cq)
+        km = np.array([len(c) for c in cms], dtype=np.int64)
+        codes, inv = np.unique(np.concatenate([cq, *cms]), return_inverse=True)
+        nc = len(codes)
+        key_m = np.repeat(np.arange(P), km) * nc + inv[kq:]  # (pair, class) of each match row
+        order_m = np.argsort(key_m, kind="stable")  # match rows by (pair, class, row)
+        per_key = np.bincount(key_m, minlength=P * nc)
+        key_q = (np.arange(P)[:, None] * nc + inv[:kq][None, :]).reshape(-1)  # (pair, query node)
+        n_pi = per_key[key_q]
+        cand = n_pi > 0
+        n_cand = cand.reshape(P, kq).sum(axis=1)
+        seg_i = np.tile(np.arange(kq), P)[cand]
+        seg_len = n_pi[cand]
+        seg_pair = np.repeat(np.arange(P), kq)[cand]
+        corr_m = order_m[_ranges(_exclusive_cumsum(per_key)[key_q[cand]], seg_len)]
+        corr_seg = np.repeat(np.arange(len(seg_len)), seg_len)
+        n_corr = np.bincount(seg_pair[corr_seg], minlength=P)
+        return _Batch(
+            xq=xq,
+            cq=cq,
+            xm=xm,
+            cms=cms,
+            km=km,
+            moff=_exclusive_cumsum(km),
+            n_cand=n_cand,
+            seg_base=_exclusive_cumsum(n_cand),
+            seg_pair=seg_pair,
+            seg_i=seg_i,
+            seg_len=seg_len,
+            seg_off=_exclusive_cumsum(seg_len),
+            corr_m=corr_m,
+            corr_i=seg_i[corr_seg],
+            n_corr=n_corr,
+            corr_base=_exclusive_cumsum(n_corr),
+        )
+
+
+def _draw_samples(
+    b: _Batch, pairs: np.ndarray, seeds: list, iterations: int, inlier_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The single-pair check's minimal samples of each pair, from its own generator, after the same
+    rigid-distance prefilter: (n_hyp per pair, query nodes (H, 2), match rows (H, 2))."""
+    n_draw = iterations * 4
+    draws = np.empty((len(pairs), n_draw, 2), dtype=np.int64)
+    u = np.empty((len(pairs), n_draw, 2))
+    for v, p in enumerate(pairs):
+        rng = np.random.default_rng(seeds[p])
+        draws[v] = rng.integers(0, b.n_cand[p], size=(n_draw, 2))
+        u[v] = rng.random((n_draw, 2))
+    seg = b.seg_base[pairs][:, None, None] + draws  # the segment of each drawn query node
+    iq = b.seg_i[seg]
+    jm = b.corr_m[b.seg_off[seg] + np.floor(u * b.seg_len[seg]).astype(np.int64)]
+    i0, i1, j0, j1 = iq[..., 0], iq[..., 1], jm[..., 0], jm[..., 1]
+    # The single-pair check's norms, bit for bit: sqrt(x * x + y * y).
+    nqx, nqy, nmx, nmy = b.xq[:, 0], b.xq[:, 1], b.xm[:, 0], b.xm[:, 1]
+    ax, ay = nqx[i0] - nqx[i1], nqy[i0] - nqy[i1]
+    bx, by = nmx[j0] - nmx[j1], nmy[j0] - nmy[j1]
+    dq, dm = np.sqrt(ax * ax + ay * ay), np.sqrt(bx * bx + by * by)
+    good = (i0 != i1) & (np.abs(dq - dm) < inlier_m) & (dq > 2.0 * inlier_m)
+    good &= np.cumsum(good, axis=1) <= iterations  # the first `iterations` survivors
+    hv, hd = np.nonzero(good)  # pair-major, draw order within a pair
+    return np.bincount(hv, minlength=len(pairs)), iq[hv, hd], jm[hv, hd]
+
+
+def _score_hypotheses(
+    b: _Batch, pairs: np.ndarray, n_hyp: np.ndarray, c, s, tx, ty, inlier_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Inlier count and squared error of every hypothesis, as the single-pair check counts them.
+
+    |q - R m - t|^2 for every (hypothesis, correspondence of its pair) is one matrix product per
+    pair: per-correspondence features times per-hypothesis coefficients (the square expanded), then
+    a minimum per segment (the nearest same-class match node of each query node).
+    """
+    pq, pm = b.xq[:, :2], b.xm[:, :2]
+    qx, qy = pq[b.corr_i, 0], pq[b.corr_i, 1]
+    mx, my = pm[b.corr_m, 0], pm[b.corr_m, 1]
+    one = np.ones_like(qx)
+    feat = np.stack([qx * qx + qy * qy + mx * mx + my * my, one, qx * mx + qy * my, qy * mx - qx * my], 1)
+    feat = np.c_[feat, qx, qy, mx, my]
+    coef = np.stack([np.ones_like(c), tx * tx + ty * ty, -2 * c, -2 * s, -2 * tx, -2 * ty], 1)
+    coef = np.c_[coef, 2 * (c * tx + s * ty), 2 * (c * ty - s * tx)]
+    sizes = n_hyp * b.n_corr[pairs]
+    hyp_base = _exclusive_cumsum(n_hyp)
+    near2 = []  # per (hypothesis, query node): the nearest same-class match node, squared
+    bounds = np.flatnonzero(np.diff(np.cumsum(sizes) // _MAX_SCORES)) + 1  # memory: pairs in groups
+    for group in np.split(np.arange(len(pairs)), bounds):
+        block = _exclusive_cumsum(sizes[group])
+        d2 = np.empty(int(sizes[group].sum()))
+        starts = []
+        for v, o in zip(group, block, strict=True):
+            p, h0, h = pairs[v], hyp_base[v], n_hyp[v]
+            a, n = b.corr_base[p], b.n_corr[p]
+            np.matmul(coef[h0 : h0 + h], feat[a : a + n].T, out=d2[o : o + h * n].reshape(h, n))
+            local = b.seg_off[b.seg_base[p] : b.seg_base[p] + b.n_cand[p]] - a
+            starts.append((o + n * np.arange(h)[:, None] + local[None, :]).reshape(-1))
+        near2.append(np.minimum.reduceat(d2, np.concatenate(starts)))
+    near2 = np.maximum(np.concatenate(near2), 0.0)
+    inl = near2 < inlier_m * inlier_m
+    hyp_off = _exclusive_cumsum(np.repeat(b.n_cand[pairs], n_hyp))
+    return np.add.reduceat(inl, hyp_off, dtype=np.int64), np.add.reduceat(np.where(inl, near2, 0.0), hyp_off)
+
+
 def _break_near_ties(
     best: np.ndarray,
     counts: np.ndarray,
@@ -237,197 +374,26 @@ def _break_near_ties(
     return best
 
 
-def estimate_relative_poses(
-    query_graph,
-    match_graphs,
-    seeds,
-    *,
-    mode: str = "2d",
-    inlier_m: float = 1.0,
-    iterations: int = 200,
-    min_inliers: int = 6,
-    min_inlier_ratio: float = 0.0,
-    max_offset_m: float | None = None,
-) -> list[RelativePose]:
-    """`estimate_relative_pose` of one query against many matches, `seeds[p]` for `match_graphs[p]`.
-
-    Same draws per pair as the single-pair check (each pair's own generator), so a pair's result
-    does not depend on the batch; but the hypotheses of all pairs are scored in a few array passes
-    over the same-class correspondences only, and the refinement is a closed-form 2D Kabsch over
-    all pairs at once. Small graphs make the single-pair check pay numpy's per-call cost, not
-    arithmetic. 3D mode runs the single-pair check per match.
-    """
-    seeds = list(seeds)
-    if len(seeds) != len(match_graphs):
-        raise ValueError(f"{len(match_graphs)} match graphs but {len(seeds)} seeds")
-    opts = dict(
-        mode=mode,
-        inlier_m=inlier_m,
-        iterations=iterations,
-        min_inliers=min_inliers,
-        min_inlier_ratio=min_inlier_ratio,
-        max_offset_m=max_offset_m,
-    )
-    if mode != "2d":
-        pairs = zip(match_graphs, seeds, strict=True)
-        return [estimate_relative_pose(query_graph, g, seed=s, **opts) for g, s in pairs]
-    out = [RelativePose.failed()] * len(match_graphs)
-    if not match_graphs:
-        return out
-    need = 2
-    cq = np.asarray(query_graph.classes, dtype=np.int64).reshape(-1)
-    gq = _gravity(query_graph)
-    xq = np.asarray(query_graph.centroids, dtype=np.float64).reshape(-1, 3) @ gq.T
-    cms = [np.asarray(g.classes, dtype=np.int64).reshape(-1) for g in match_graphs]
-    gms = [_gravity(g) for g in match_graphs]
-    xm = np.concatenate(
-        [
-            np.asarray(g.centroids, dtype=np.float64).reshape(-1, 3) @ r.T
-            for g, r in zip(match_graphs, gms, strict=True)
-        ]
-    )
-    P, kq = len(match_graphs), len(cq)
-    km = np.array([len(c) for c in cms], dtype=np.int64)
-    moff = _exclusive_cumsum(km)  # first row of each match graph in `xm`
-    pq, pm = xq[:, :2], xm[:, :2]
-
-    # Same-class correspondences of every pair, grouped by (pair, query node), match nodes ascending:
-    # the class groups the single-pair check draws from, and the candidates of its nearest search.
-    codes, inv = np.unique(np.concatenate([cq, *cms]), return_inverse=True)
-    nc = len(codes)
-    code_q, code_m = inv[:kq], inv[kq:]
-    key_m = np.repeat(np.arange(P), km) * nc + code_m
-    order_m = np.argsort(key_m, kind="stable")  # global match rows by (pair, class, row)
-    per_key = np.bincount(key_m, minlength=P * nc)
-    key_start = _exclusive_cumsum(per_key)
-    key_q = (np.arange(P)[:, None] * nc + code_q[None, :]).reshape(-1)  # (pair, query node)
-    n_pi = per_key[key_q]
-    cand = n_pi > 0
-    n_cand = cand.reshape(P, kq).sum(axis=1)
-    seg_pair = np.repeat(np.arange(P), kq)[cand]
-    seg_i = np.tile(np.arange(kq), P)[cand]
-    seg_len = n_pi[cand]
-    seg_off = _exclusive_cumsum(seg_len)  # segment -> first correspondence
-    seg_base = _exclusive_cumsum(n_cand)  # pair -> first segment
-    corr_m = order_m[_ranges(key_start[key_q[cand]], seg_len)]  # global match row
-    corr_seg = np.repeat(np.arange(len(seg_len)), seg_len)
-    corr_i = seg_i[corr_seg]
-    corr_pair = seg_pair[corr_seg]
-    n_corr = np.bincount(corr_pair, minlength=P)
-    corr_base = _exclusive_cumsum(n_corr)
-
-    # Per-pair draws, exactly as the single-pair check makes them.
-    valid = np.flatnonzero((n_cand >= max(need, min_inliers)) & (km >= need))
-    if len(valid) == 0:
-        return out
-    n_draw = iterations * 4
-    draws = np.empty((len(valid), n_draw, need), dtype=np.int64)
-    u = np.empty((len(valid), n_draw, need))
-    for v, p in enumerate(valid):
-        rng = np.random.default_rng(seeds[p])
-        draws[v] = rng.integers(0, n_cand[p], size=(n_draw, need))
-        u[v] = rng.random((n_draw, need))
-    seg = seg_base[valid][:, None, None] + draws  # (V, n_draw, need) segment of each drawn query node
-    iq = seg_i[seg]
-    jm = corr_m[seg_off[seg] + np.floor(u * seg_len[seg]).astype(np.int64)]
-    i0, i1, j0, j1 = iq[..., 0], iq[..., 1], jm[..., 0], jm[..., 1]
-    good = i0 != i1
-    # The single-pair check's norms, bit for bit: sqrt(x * x + y * y).
-    nqx, nqy, nmx, nmy = xq[:, 0], xq[:, 1], xm[:, 0], xm[:, 1]
-    ax, ay = nqx[i0] - nqx[i1], nqy[i0] - nqy[i1]
-    bx, by = nmx[j0] - nmx[j1], nmy[j0] - nmy[j1]
-    dq, dm = np.sqrt(ax * ax + ay * ay), np.sqrt(bx * bx + by * by)
-    good &= (np.abs(dq - dm) < inlier_m) & (dq > 2.0 * inlier_m)
-    good &= np.cumsum(good, axis=1) <= iterations  # the first `iterations` survivors
-    hv, hd = np.nonzero(good)  # pair-major, draw order within a pair
-    n_hyp = np.bincount(hv, minlength=len(valid))
-    keep = n_hyp > 0
-    valid, n_hyp = valid[keep], n_hyp[keep]
-    if len(valid) == 0:
-        return out
-    iq, jm = iq[hv, hd], jm[hv, hd]
-    rot, t = _hypotheses_2d(pq, pm, iq, jm)
-    c, s = rot[:, 0, 0], rot[:, 1, 0]
-
-    # |q - R m - t|^2 for every (hypothesis, correspondence of its pair) as one product per pair:
-    # expanded into per-correspondence features times per-hypothesis coefficients.
-    qx, qy = pq[corr_i, 0], pq[corr_i, 1]
-    mx, my = pm[corr_m, 0], pm[corr_m, 1]
-    feat = np.stack(
-        [
-            qx * qx + qy * qy + mx * mx + my * my,
-            np.ones_like(qx),
-            qx * mx + qy * my,
-            qy * mx - qx * my,
-            qx,
-            qy,
-            mx,
-            my,
-        ],
-        axis=1,
-    )
-    tx, ty = t[:, 0], t[:, 1]
-    coef = np.stack(
-        [
-            np.ones_like(c),
-            tx * tx + ty * ty,
-            -2 * c,
-            -2 * s,
-            -2 * tx,
-            -2 * ty,
-            2 * (c * tx + s * ty),
-            2 * (c * ty - s * tx),
-        ],
-        axis=1,
-    )
-    sizes = n_hyp * n_corr[valid]
-    hyp_base = _exclusive_cumsum(n_hyp)
-    near2 = []  # per (hypothesis, query node): the nearest same-class match node, squared
-    bounds = np.flatnonzero(np.diff(np.cumsum(sizes) // _MAX_SCORES)) + 1  # memory: pairs in groups
-    for group in np.split(np.arange(len(valid)), bounds):
-        block = _exclusive_cumsum(sizes[group])
-        d2 = np.empty(int(sizes[group].sum()))
-        starts = []
-        for v, b in zip(group, block, strict=True):
-            p, h0, h = valid[v], hyp_base[v], n_hyp[v]
-            a, n = corr_base[p], n_corr[p]
-            np.matmul(coef[h0 : h0 + h], feat[a : a + n].T, out=d2[b : b + h * n].reshape(h, n))
-            local = seg_off[seg_base[p] : seg_base[p] + n_cand[p]] - a
-            starts.append((b + n * np.arange(h)[:, None] + local[None, :]).reshape(-1))
-        near2.append(np.minimum.reduceat(d2, np.concatenate(starts)))
-    near2 = np.maximum(np.concatenate(near2), 0.0)
-    inl = near2 < inlier_m * inlier_m
-    hyp_off = _exclusive_cumsum(np.repeat(n_cand[valid], n_hyp))
-    counts = np.add.reduceat(inl, hyp_off, dtype=np.int64)
-    cost = np.add.reduceat(np.where(inl, near2, 0.0), hyp_off)
-
-    def rescore(v: int, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Inlier counts and costs of pair `v`'s hypotheses `cand` as the single-pair check scores them."""
-        p = valid[v]
-        moved = np.einsum("hij,mj->hmi", rot[cand], pm[moff[p] : moff[p] + km[p]]) + t[cand][:, None, :]
-        dist, _ = _nearest_same_class(pq, cq, moved, cms[p])
-        inl = dist < inlier_m
-        return inl.sum(axis=1), np.where(inl, dist**2, 0.0).sum(axis=1)
-
-    # Most inliers; ties broken by the smaller squared error, then by draw order.
-    hyp_pair = np.repeat(np.arange(len(valid)), n_hyp)
-    order = np.lexsort((np.arange(len(counts)), cost, -counts, hyp_pair))
-    best = order[hyp_base]
-    best = _break_near_ties(best, counts, cost, hyp_pair, np.stack([c, s, tx, ty], axis=1), need, rescore)
-    c, s, tx, ty = c[best], s[best], tx[best], ty[best]
-
-    # Refine all pairs together: re-associate, closed-form 2D Kabsch on the inliers, three times.
-    V = len(valid)
-    slot = np.full(P, -1)
-    slot[valid] = np.arange(V)
-    segs = _ranges(seg_base[valid], n_cand[valid])  # segments of the refined pairs
-    s_len, s_off = seg_len[segs], seg_off[segs]
-    corr = _ranges(s_off, s_len)
+def _refine(
+    b: _Batch, pairs: np.ndarray, c, s, tx, ty, inlier_m: float, need: int
+) -> tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray, np.ndarray]:
+    """The single-pair check's refinement for all pairs at once: associate each query node with its
+    nearest same-class match node, closed-form 2D Kabsch on the inliers, three times; a pair keeps
+    its last association of at least `need` inliers. Returns the refined (c, s, tx, ty) and, per
+    kept inlier, its pair's slot, query node and match row."""
+    V = len(pairs)
+    slot = np.full(len(b.km), -1)
+    slot[pairs] = np.arange(V)
+    segs = _ranges(b.seg_base[pairs], b.n_cand[pairs])  # segments of these pairs
+    s_len = b.seg_len[segs]
+    corr = _ranges(b.seg_off[segs], s_len)
     sub_off = _exclusive_cumsum(s_len)
-    sv = slot[seg_pair[segs]]  # refined pair of each segment
+    sv = slot[b.seg_pair[segs]]  # slot of each segment
     cv = np.repeat(sv, s_len)  # ... and of each correspondence
-    cqx, cqy, cmx, cmy = qx[corr], qy[corr], mx[corr], my[corr]
-    dqx, dqy = pq[seg_i[segs], 0], pq[seg_i[segs], 1]  # each segment's query node
+    pq, pm = b.xq[:, :2], b.xm[:, :2]
+    cqx, cqy = pq[b.corr_i[corr], 0], pq[b.corr_i[corr], 1]
+    cmx, cmy = pm[b.corr_m[corr], 0], pm[b.corr_m[corr], 1]
+    dqx, dqy = pq[b.seg_i[segs], 0], pq[b.seg_i[segs], 1]  # each segment's query node
     active = np.ones(V, dtype=bool)
     last = np.full(V, -1)  # the last iteration whose association a pair kept
     kept_inl, kept_at = [], []
@@ -455,21 +421,89 @@ def estimate_relative_poses(
         c, s = np.where(active, nc_, c), np.where(active, ns_, s)
         tx = np.where(active, cdx - (nc_ * csx - ns_ * csy), tx)
         ty = np.where(active, cdy - (ns_ * csx + nc_ * csy), ty)
-    have = last >= 0
-    if not have.any():
-        return out
+    if not kept_inl:
+        empty = np.zeros(0, dtype=np.int64)
+        return (c, s, tx, ty), empty, empty, empty
     pick = np.maximum(last[sv], 0)
-    sel_seg = np.stack(kept_inl)[pick, np.arange(len(segs))] & have[sv]
-    sel_m = corr_m[corr[np.stack(kept_at)[pick, np.arange(len(segs))]]]
+    sel = np.stack(kept_inl)[pick, np.arange(len(segs))] & (last[sv] >= 0)
+    at = np.stack(kept_at)[pick, np.arange(len(segs))]
+    return (c, s, tx, ty), sv[sel], b.seg_i[segs[sel]], b.corr_m[corr[at[sel]]]
+
+
+def estimate_relative_poses(
+    query_graph,
+    match_graphs,
+    seeds,
+    *,
+    mode: str = "2d",
+    inlier_m: float = 1.0,
+    iterations: int = 200,
+    min_inliers: int = 6,
+    min_inlier_ratio: float = 0.0,
+    max_offset_m: float | None = None,
+) -> list[RelativePose]:
+    """`estimate_relative_pose` of one query against many matches, `seeds[p]` for `match_graphs[p]`.
+
+    Same draws per pair as the single-pair check (each pair's own generator), so a pair's result
+    does not depend on the batch; but the hypotheses of all pairs are scored in a few array passes
+    over the same-class correspondences only, and the refinement is a closed-form 2D Kabsch over
+    all pairs at once. Small graphs make the single-pair check pay numpy's per-call cost, not
+    arithmetic. 3D mode runs the single-pair check per match.
+    """
+    seeds = list(seeds)
+    if len(seeds) != len(match_graphs):
+        raise ValueError(f"{len(match_graphs)} match graphs but {len(seeds)} seeds")
+    if mode != "2d":
+        opts = dict(
+            mode=mode,
+            inlier_m=inlier_m,
+            iterations=iterations,
+            min_inliers=min_inliers,
+            min_inlier_ratio=min_inlier_ratio,
+            max_offset_m=max_offset_m,
+        )
+        pairs = zip(match_graphs, seeds, strict=True)
+        return [estimate_relative_pose(query_graph, g, seed=s, **opts) for g, s in pairs]
+    out = [RelativePose.failed()] * len(match_graphs)
+    if not match_graphs:
+        return out
+    need = 2
+    b = _Batch.build(query_graph, match_graphs)
+    pairs = np.flatnonzero((b.n_cand >= max(need, min_inliers)) & (b.km >= need))
+    if len(pairs) == 0:
+        return out
+    n_hyp, iq, jm = _draw_samples(b, pairs, seeds, iterations, inlier_m)
+    pairs, n_hyp = pairs[n_hyp > 0], n_hyp[n_hyp > 0]
+    if len(pairs) == 0:
+        return out
+    pq, pm = b.xq[:, :2], b.xm[:, :2]
+    rot, t = _hypotheses_2d(pq, pm, iq, jm)
+    c, s, tx, ty = rot[:, 0, 0], rot[:, 1, 0], t[:, 0], t[:, 1]
+    counts, cost = _score_hypotheses(b, pairs, n_hyp, c, s, tx, ty, inlier_m)
+
+    def rescore(v: int, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inlier counts and costs of hypotheses `cand` of `pairs[v]` as the single-pair check scores them."""
+        p = pairs[v]
+        moved = np.einsum("hij,mj->hmi", rot[cand], pm[b.moff[p] : b.moff[p] + b.km[p]]) + t[cand][:, None, :]
+        dist, _ = _nearest_same_class(pq, b.cq, moved, b.cms[p])
+        inl = dist < inlier_m
+        return inl.sum(axis=1), np.where(inl, dist**2, 0.0).sum(axis=1)
+
+    # Most inliers; ties broken by the smaller squared error, then by draw order.
+    hyp_pair = np.repeat(np.arange(len(pairs)), n_hyp)
+    best = np.lexsort((np.arange(len(counts)), cost, -counts, hyp_pair))[_exclusive_cumsum(n_hyp)]
+    best = _break_near_ties(best, counts, cost, hyp_pair, np.stack([c, s, tx, ty], axis=1), need, rescore)
+    (c, s, tx, ty), w, qrow, mrow = _refine(b, pairs, c[best], s[best], tx[best], ty[best], inlier_m, need)
+    if len(w) == 0:
+        return out
 
     # Height offset (median), residual in 3D, back to the sensor frames.
-    w = sv[sel_seg]
-    qrow, mrow = seg_i[segs[sel_seg]], sel_m[sel_seg]
+    V = len(pairs)
+    xq, xm = b.xq, b.xm
     n_in = np.bincount(w, minlength=V)
     dz = xq[qrow, 2] - xm[mrow, 2]
-    srt = np.lexsort((dz, w))
-    dz_sorted, first = dz[srt], _exclusive_cumsum(n_in)
-    hi = first + n_in // 2
+    dz_sorted = dz[np.lexsort((dz, w))]
+    hi = _exclusive_cumsum(n_in) + n_in // 2
     lo = np.where(n_in % 2 == 1, hi, hi - 1)
     lo, hi = np.minimum(lo, len(dz) - 1), np.minimum(hi, len(dz) - 1)
     tz = np.where(n_in > 0, (dz_sorted[lo] + dz_sorted[hi]) / 2, 0.0)
@@ -481,15 +515,13 @@ def estimate_relative_poses(
     T2[:, 0, 0], T2[:, 0, 1], T2[:, 1, 0], T2[:, 1, 1] = c, -s, s, c
     T2[:, 0, 3], T2[:, 1, 3], T2[:, 2, 3] = tx, ty, tz
     Gq = np.eye(4)
-    Gq[:3, :3] = gq
+    Gq[:3, :3] = _gravity(query_graph)
     Gm = np.tile(np.eye(4), (V, 1, 1))
-    Gm[:, :3, :3] = np.stack([gms[p] for p in valid])
+    Gm[:, :3, :3] = np.stack([_gravity(match_graphs[p]) for p in pairs])
     T = Gq.T @ T2 @ Gm
-    for v, p in enumerate(valid):
-        if not have[v]:
-            continue
-        k = int(n_in[v])
-        ok = k >= min_inliers and k >= min_inlier_ratio * min(kq, int(km[p]))
+    for v in np.flatnonzero(n_in > 0):
+        p, k = int(pairs[v]), int(n_in[v])
+        ok = k >= min_inliers and k >= min_inlier_ratio * min(len(b.cq), int(b.km[p]))
         if max_offset_m is not None:
             ok = ok and float(np.hypot(tx[v], ty[v])) <= max_offset_m
         out[p] = RelativePose(bool(ok), T[v], k, float(residual[v]))
