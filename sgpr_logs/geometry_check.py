@@ -5,6 +5,10 @@ gravity-aligned plane, or 3 in 3D) with a rigid-distance prefilter, every hypoth
 as arrays, then least-squares refinement (Kabsch) on the inliers. A candidate whose best hypothesis
 explains too few nodes is rejected: the network alone cannot tell look-alike blocks apart, the
 layout of the nodes can. Seeded per (query, match) so results do not depend on processing order.
+
+`estimate_relative_pose` checks one pair and is the reference; `estimate_relative_poses` checks one
+query against its whole shortlist with the same draws and results, but in a few array passes: the
+graphs are small, so per-pair work is numpy call overhead, not arithmetic.
 """
 
 from __future__ import annotations
