@@ -101,6 +101,10 @@ def test_empty_cloud():
     )
     out = decode_pointcloud2(msg)
     assert out.xyz.shape == (0, 3) and out.xyz.dtype == np.float32
+    # With a label field after x, y, z (its offset lies past the empty buffer).
+    cols = {c: np.zeros(0, np.float32) for c in "xyz"} | {"label": np.zeros(0, np.uint32)}
+    out = decode_pointcloud2(cloud_msg(1, "f", cols, point_step=32))
+    assert out.xyz.shape == (0, 3) and out.labels.shape == (0,) and out.labels.dtype == np.uint32
 
 
 def test_layout_errors():

@@ -145,6 +145,8 @@ def _xyz_source(msg, by_name: dict[str, CloudField], buf: np.ndarray, n: int) ->
             xyz[:, i] = col[:, 0] if col.ndim > 1 else col
         return xyz, False
     order = ">" if msg.is_bigendian else "<"
+    if n == 0:
+        return np.zeros((0, 3), dtype=np.float32), False
     if code == "f4" and np.dtype(order + code).isnative:
         return np.ndarray((n,), dtype="V12", buffer=buf, offset=x.offset, strides=(step,)), True
     return np.ndarray((n, 3), dtype=order + code, buffer=buf, offset=x.offset, strides=(step, size)), False
@@ -163,6 +165,8 @@ def _label_source(msg, by_name: dict[str, CloudField], buf: np.ndarray, n: int, 
             f"PointCloud2 field {name!r} (offset {f.offset}, {dtype.itemsize} bytes) "
             f"lies outside point_step {int(msg.point_step)}"
         )
+    if n == 0:
+        return np.zeros(0, dtype=dtype)
     return np.ndarray((n,), dtype=dtype, buffer=buf, offset=f.offset, strides=(int(msg.point_step),))
 
 
