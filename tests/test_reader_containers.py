@@ -274,3 +274,16 @@ def test_one_undecodable_cloud_is_skipped_but_a_bad_first_cloud_is_an_error(tmp_
     path = write_log(tmp_path / "bad0.mcap", "mcap", clouds(bad=0))
     with open_log(path) as log, pytest.raises(MessageDecodeError, match="/c"):
         list(log.scans())
+
+
+def test_two_streams_of_one_zstd_log_read_together(tmp_path):
+    """Each stream has its own read-ahead thread (and zstd decompressor); interleaved, both are whole."""
+    msgs = sim_messages(n_scans=10, points=1500)
+    path = write_log(tmp_path / "z.mcap", "mcap-zstd", msgs, chunk_size=16 * 1024)
+    with open_log(path) as a, open_log(path) as b:
+        pairs = list(zip(a.scans(), b.scans(), strict=True))
+    assert len(pairs) == 10
+    for sa, sb in pairs:
+        assert sa.stamp_ns == sb.stamp_ns
+        np.testing.assert_array_equal(sa.xyz, sb.xyz)
+        np.testing.assert_array_equal(sa.labels, sb.labels)

@@ -13,11 +13,11 @@ its new end; recorders append to their files, they do not truncate them.)
 
 from __future__ import annotations
 
-import functools
 import io
 import mmap
 import os
 import struct
+import threading
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -108,11 +108,18 @@ def _message(body: memoryview) -> MessageRecord:
     return MessageRecord(cid, log_time, body[_MSG.size :])
 
 
-@functools.cache
-def _zstd():
-    import zstandard
+_local = threading.local()
 
-    return zstandard.ZstdDecompressor()
+
+def _zstd():
+    """This thread's decompressor (a ZstdDecompressor must not be shared between threads, and two
+    read-ahead threads run at once when two streams of a log are read together)."""
+    dec = getattr(_local, "zstd", None)
+    if dec is None:
+        import zstandard
+
+        dec = _local.zstd = zstandard.ZstdDecompressor()
+    return dec
 
 
 def _decompress(compression: str, data: memoryview, size: int) -> memoryview:
