@@ -3,7 +3,8 @@
 Makes a 64-beam log itself (1875 columns = 120,000 points a scan, point_step 32 with x, y, z,
 intensity, time, label, ring and padding; about 3 % no-return NaN rows) in a temporary folder as
 MCAP uncompressed, MCAP zstd (4 MB chunks) and a ROS 1 bag, then for each prints:
-  raw      seconds to read the file's bytes (8 MB reads, page cache warm)
+  raw      seconds to read the file's bytes (8 MB reads, page cache warm); the reader itself
+           memory-maps MCAP chunks, so it never makes this copy
   +decomp  MCAP zstd: seconds to read every record and decompress every chunk with the same
            zstandard library the reader uses (one thread, nothing parsed); others: = raw
   decode   seconds (wall) for `open_log(path).scans()` to yield every Scan (finite xyz float32 +
