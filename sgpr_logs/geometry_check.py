@@ -304,9 +304,11 @@ def _draw_samples(
     seg = b.seg_base[pairs][:, None, None] + draws  # the segment of each drawn query node
     iq = b.seg_i[seg]
     jm = b.corr_m[b.seg_off[seg] + np.floor(u * b.seg_len[seg]).astype(np.int64)]
-    i0, i1, j0, j1 = iq[..., 0], iq[..., 1], jm[..., 0], jm[..., 1]
+    i0, i1 = np.moveaxis(iq, 2, 0).copy()  # contiguous index arrays gather faster
+    j0, j1 = np.moveaxis(jm, 2, 0).copy()
     # The single-pair check's norms, bit for bit: sqrt(x * x + y * y).
-    nqx, nqy, nmx, nmy = b.xq[:, 0], b.xq[:, 1], b.xm[:, 0], b.xm[:, 1]
+    nqx, nqy = b.xq[:, :2].T.copy()
+    nmx, nmy = b.xm[:, :2].T.copy()
     ax, ay = nqx[i0] - nqx[i1], nqy[i0] - nqy[i1]
     bx, by = nmx[j0] - nmx[j1], nmy[j0] - nmy[j1]
     dq, dm = np.sqrt(ax * ax + ay * ay), np.sqrt(bx * bx + by * by)
@@ -328,11 +330,13 @@ def _score_hypotheses(
     pq, pm = b.xq[:, :2], b.xm[:, :2]
     qx, qy = pq[b.corr_i, 0], pq[b.corr_i, 1]
     mx, my = pm[b.corr_m, 0], pm[b.corr_m, 1]
-    one = np.ones_like(qx)
-    feat = np.stack([qx * qx + qy * qy + mx * mx + my * my, one, qx * mx + qy * my, qy * mx - qx * my], 1)
-    feat = np.c_[feat, qx, qy, mx, my]
-    coef = np.stack([np.ones_like(c), tx * tx + ty * ty, -2 * c, -2 * s, -2 * tx, -2 * ty], 1)
-    coef = np.c_[coef, 2 * (c * tx + s * ty), 2 * (c * ty - s * tx)]
+    # d^2 = |q|^2 + |m|^2 + |t|^2 - 2 c (q.m) - 2 s (q x m) - 2 t.q + 2 (R^T t).m
+    sq, one = qx * qx + qy * qy + mx * mx + my * my, np.ones_like(qx)
+    feat = np.stack([sq, one, qx * mx + qy * my, qy * mx - qx * my, qx, qy, mx, my])  # (8, C)
+    rtx, rty = c * tx + s * ty, c * ty - s * tx
+    coef = np.stack(
+        [np.ones_like(c), tx * tx + ty * ty, -2 * c, -2 * s, -2 * tx, -2 * ty, 2 * rtx, 2 * rty], 1
+    )
     sizes = n_hyp * b.n_corr[pairs]
     hyp_base = _exclusive_cumsum(n_hyp)
     near2 = []  # per (hypothesis, query node): the nearest same-class match node, squared
@@ -344,7 +348,7 @@ def _score_hypotheses(
         for v, o in zip(group, block, strict=True):
             p, h0, h = pairs[v], hyp_base[v], n_hyp[v]
             a, n = b.corr_base[p], b.n_corr[p]
-            np.matmul(coef[h0 : h0 + h], feat[a : a + n].T, out=d2[o : o + h * n].reshape(h, n))
+            np.matmul(coef[h0 : h0 + h], feat[:, a : a + n], out=d2[o : o + h * n].reshape(h, n))
             local = b.seg_off[b.seg_base[p] : b.seg_base[p] + b.n_cand[p]] - a
             starts.append((o + n * np.arange(h)[:, None] + local[None, :]).reshape(-1))
         near2.append(np.minimum.reduceat(d2, np.concatenate(starts)))
