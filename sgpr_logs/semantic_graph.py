@@ -27,8 +27,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from sgpr_logs.errors import ConfigError, LabelError
@@ -315,40 +313,27 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
     cells = np.multiply(scaled, 1.0 / _CELL, order="C").astype(np.int64)  # >= 0: truncation is floor
     cells[0] += groups * (int(cells[0].max()) + 8)  # classes side by side, never within reach
 
-    dims = cells.max(axis=1) + 1
-    volume = float(dims[0]) * float(dims[1]) * float(dims[2])
-    if volume < 2.0**62:
-        key = (cells[0] * dims[1] + cells[1]) * dims[2] + cells[2]
-        order = np.argsort(key.astype(np.uint32) if volume < 2.0**32 else key)  # 32 bits sort faster
-        sorted_key = key[order]
-        new_cell = np.empty(n, dtype=bool)
-        new_cell[0] = True
-        np.not_equal(sorted_key[1:], sorted_key[:-1], out=new_cell[1:])
-    else:  # points spread over kilometres at a small tolerance: sort the cell rows instead
-        order = np.lexsort((cells[2], cells[1], cells[0]))
-        sc = cells[:, order]
-        new_cell = np.empty(n, dtype=bool)
-        new_cell[0] = True
-        new_cell[1:] = (sc[:, 1:] != sc[:, :-1]).any(axis=0)
-    first = np.flatnonzero(new_cell)
+    order, first = _sort_cells(cells)
     n_cells = len(first)
-    cell_of = np.cumsum(new_cell) - 1  # cell of each point, in sorted order
     q = np.take(scaled, order, axis=1)
-    lo = np.minimum.reduceat(q, first, axis=1)
-    hi = np.maximum.reduceat(q, first, axis=1)
-    rep = np.take(q, first, axis=1)
+    # per cell: box low corner, high corner and a representative point, as one (9, cells) array
+    box = np.empty((9, n_cells))
+    np.minimum.reduceat(q, first, axis=1, out=box[0:3])
+    np.maximum.reduceat(q, first, axis=1, out=box[3:6])
+    np.take(q, first, axis=1, out=box[6:9])
 
-    cell_xyz = np.take(cells, np.take(order, first), axis=1).T.astype(np.float64)
-    pairs = cKDTree(cell_xyz).query_pairs(2.0, p=np.inf, output_type="ndarray")
-    a, b = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
-    lo_a, hi_a, lo_b, hi_b = (np.take(v, i, axis=1) for v, i in ((lo, a), (hi, a), (lo, b), (hi, b)))
-    gap = np.maximum(np.maximum(lo_a - hi_b, lo_b - hi_a), 0.0)
+    a, b = _cell_pairs(np.take(cells, np.take(order, first), axis=1))
+    box_a, box_b = np.take(box, a, axis=1), np.take(box, b, axis=1)
+    u = box_a[0:3] - box_b[3:6]  # lo_a - hi_b
+    v = box_b[0:3] - box_a[3:6]  # lo_b - hi_a
+    gap = np.maximum(u, v)
+    np.maximum(gap, 0.0, out=gap)
     near = _sq_norm(gap) <= 1.0
-    span = np.maximum(hi_a - lo_b, hi_b - lo_a)
-    d_rep = np.take(rep, a, axis=1) - np.take(rep, b, axis=1)
-    certain = near & ((_sq_norm(span) <= 1.0) | (_sq_norm(d_rep) <= 1.0))
-    ea, eb = np.compress(certain, a), np.compress(certain, b)
-    label = _components(n_cells, ea, eb)
+    # farthest corners: max(hi_a - lo_b, hi_b - lo_a) = -min(u, v), the same squared
+    np.minimum(u, v, out=u)
+    d_rep = box_a[6:9] - box_b[6:9]
+    certain = near & ((_sq_norm(u) <= 1.0) | (_sq_norm(d_rep) <= 1.0))
+    label = _components(n_cells, np.compress(certain, a), np.compress(certain, b))
 
     undecided = near & ~certain
     ua, ub = np.compress(undecided, a), np.compress(undecided, b)
@@ -356,65 +341,130 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
     ua, ub = np.compress(open_pair, ua), np.compress(open_pair, ub)
     if len(ua):
         counts = np.diff(np.append(first, n))
-        linked = _pairs_within_one(ua, ub, first, counts, q, lo, hi)
+        linked = _pairs_within_one(ua, ub, first, counts, q, box)
         if linked.any():
-            label = _components(n_cells, np.concatenate([ea, ua[linked]]), np.concatenate([eb, ub[linked]]))
+            label = _components(n_cells, np.compress(linked, ua), np.compress(linked, ub), label)
 
+    is_root = label == np.arange(n_cells)
+    ids = np.cumsum(is_root) - 1  # components numbered by their smallest cell
     out = np.empty(n, dtype=np.int64)
-    out[order] = label[cell_of]
+    out[order] = np.repeat(np.take(ids, label), np.diff(np.append(first, n)))
     return out
+
+
+def _sort_cells(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(order, first): points sorted by cell, and the sorted position where each cell starts."""
+    n = cells.shape[1]
+    dims = cells.max(axis=1) + 1
+    volume = float(dims[0]) * float(dims[1]) * float(dims[2])
+    bits = max(n - 1, 1).bit_length()
+    if volume * 2.0**bits < 2.0**62:
+        # cell key and point index in one int64: a plain sort (SIMD) is twice as fast as argsort
+        key = (cells[0] * dims[1] + cells[1]) * dims[2] + cells[2]
+        packed = (key << bits) | np.arange(n)
+        packed.sort()
+        order = packed & ((1 << bits) - 1)
+        packed >>= bits
+        new_cell = packed[1:] != packed[:-1]
+    else:  # points spread over kilometres at a small tolerance: sort the cell rows instead
+        order = np.lexsort((cells[2], cells[1], cells[0]))
+        sc = np.take(cells, order, axis=1)
+        new_cell = (sc[:, 1:] != sc[:, :-1]).any(axis=0)
+    first = np.flatnonzero(new_cell)
+    first += 1
+    return order, np.concatenate([np.zeros(1, dtype=first.dtype), first])
+
+
+# Neighbour columns (dx, dy) of a cell column, forward half: each unordered pair of columns once.
+_FORWARD_COLUMNS = ((0, 1), (0, 2), *((dx, dy) for dx in (1, 2) for dy in range(-2, 3)))
+
+
+def _cell_pairs(cell_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a, b), a < b: pairs of cells within 2 of each other on every axis.
+
+    `cell_xyz` is (3, cells) integer, sorted by (x, y, z) and without repeats. Cells are grouped
+    in columns (x, y): neighbour columns are looked up by key, and of each pair of neighbour
+    columns the cell pairs within 2 in z are kept; in a column only the next two cells can be.
+    """
+    n = cell_xyz.shape[1]
+    stride = int(cell_xyz[1].max()) + 3  # y + dy never wraps into another x
+    if (float(cell_xyz[0].max()) + 3.0) * stride >= 2.0**62:
+        pairs = cKDTree(cell_xyz.T.astype(np.float64)).query_pairs(2.0, p=np.inf, output_type="ndarray")
+        return np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+    col = cell_xyz[0] * stride + cell_xyz[1]  # non-decreasing
+    z = cell_xyz[2]
+    same = col[1:] == col[:-1]
+    starts = np.flatnonzero(~same)
+    starts += 1
+    starts = np.concatenate([np.zeros(1, dtype=starts.dtype), starts])
+    sizes = np.diff(np.append(starts, n))
+    keys = np.take(col, starts)
+    wanted = (keys + np.array([dx * stride + dy for dx, dy in _FORWARD_COLUMNS])[:, None]).ravel()
+    found = np.searchsorted(keys, wanted)
+    np.minimum(found, len(keys) - 1, out=found)
+    hit = np.take(keys, found) == wanted
+    col_a = np.compress(hit, np.tile(np.arange(len(keys)), len(_FORWARD_COLUMNS)))
+    col_b = np.compress(hit, found)
+    # every cell of column col_a[k] with every cell of column col_b[k]
+    size_a = np.take(sizes, col_a)
+    a = _ranges(np.take(starts, col_a), size_a)
+    pair = np.repeat(np.arange(len(col_a)), size_a)
+    size_b = np.take(np.take(sizes, col_b), pair)
+    b = _ranges(np.take(np.take(starts, col_b), pair), size_b)
+    a = np.repeat(a, size_b)
+    close = np.abs(np.take(z, a) - np.take(z, b)) <= 2
+    first = np.arange(n - 1)
+    next1 = same & (z[1:] - z[:-1] <= 2)
+    next2 = same[1:] & same[:-1] & (z[2:] - z[:-2] <= 2)
+    a1, a2 = np.compress(next1, first), np.compress(next2, first[: n - 2])
+    a = np.concatenate([a1, a2, np.compress(close, a)])
+    b = np.concatenate([a1 + 1, a2 + 2, np.compress(close, b)])
+    return a, b
+
+
+def _ranges(starts: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """starts[0] .. starts[0] + sizes[0] - 1, then the same for the next, all concatenated."""
+    ends = np.cumsum(sizes)
+    total = int(ends[-1]) if len(ends) else 0
+    return np.arange(total) - np.repeat(ends - sizes - starts, sizes)
 
 
 def _sq_norm(v: np.ndarray) -> np.ndarray:
     return v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
 
 
-def _points_near_box(
-    cells: np.ndarray,
-    others: np.ndarray,
-    first: np.ndarray,
-    counts: np.ndarray,
-    q: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(point index, pair) for the points of `cells[k]` within 1 of the box of `others[k]`."""
-    reps = counts[cells]
-    pair = np.repeat(np.arange(len(cells)), reps)
-    offset = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
-    idx = np.take(np.take(first, cells), pair) + offset
-    other = np.take(others, pair)
-    p = np.take(q, idx, axis=1)
-    d = np.maximum(np.maximum(np.take(lo, other, axis=1) - p, p - np.take(hi, other, axis=1)), 0.0)
-    keep = _sq_norm(d) <= 1.0
-    return np.compress(keep, idx), np.compress(keep, pair)
-
-
 _CROSS_CHUNK = 1 << 20  # point pairs compared at once (bounds the memory of the exact check)
 
 
 def _pairs_within_one(
-    ua: np.ndarray,
-    ub: np.ndarray,
-    first: np.ndarray,
-    counts: np.ndarray,
-    q: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
+    ua: np.ndarray, ub: np.ndarray, first: np.ndarray, counts: np.ndarray, q: np.ndarray, box: np.ndarray
 ) -> np.ndarray:
     """(m,) bool: cells `ua[k]` and `ub[k]` hold two points within 1 of each other.
 
     Only points within 1 of the other cell's box can be such a pair, so all pairs of those
-    (usually few) points are compared, in chunks of about `_CROSS_CHUNK` distances.
+    (usually few) points are compared, in chunks of about `_CROSS_CHUNK` distances. Pairs are
+    numbered 0..m-1 on the A side and m..2m-1 on the B side, so one pass finds both sides' points.
     """
     m = len(ua)
-    ia, pa = _points_near_box(ua, ub, first, counts, q, lo, hi)
-    ib, pb = _points_near_box(ub, ua, first, counts, q, lo, hi)
-    nb = np.bincount(pb, minlength=m)
+    cells, others = np.concatenate([ua, ub]), np.concatenate([ub, ua])
+    reps = np.take(counts, cells)
+    ends = np.cumsum(reps)
+    pair = np.repeat(np.arange(2 * m), reps)
+    idx = np.arange(int(ends[-1])) - np.repeat(ends - reps - np.take(first, cells), reps)
+    p = np.take(q, idx, axis=1)
+    other_box = np.take(box, np.take(others, pair), axis=1)
+    d = np.maximum(other_box[0:3] - p, p - other_box[3:6])
+    np.maximum(d, 0.0, out=d)
+    keep = _sq_norm(d) <= 1.0
+    idx, pair = np.compress(keep, idx), np.compress(keep, pair)
+    side_b = pair >= m
+    ia, pa = np.compress(~side_b, idx), np.compress(~side_b, pair)
+    ib = np.compress(side_b, idx)
+    nb = np.bincount(np.compress(side_b, pair) - m, minlength=m)
     start_b = np.cumsum(nb) - nb
     linked = np.zeros(m, dtype=bool)
     # each A-side point is compared with every B-side point of its pair
-    per_point = nb[pa]
+    per_point = np.take(nb, pa)
     ends = np.cumsum(per_point)
     lo_point = 0
     while lo_point < len(ia):
@@ -433,9 +483,28 @@ def _pairs_within_one(
     return linked
 
 
-def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    graph = coo_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n)).tocsr()
-    return connected_components(graph, directed=False)[1].astype(np.int64)
+def _components(n: int, a: np.ndarray, b: np.ndarray, label: np.ndarray | None = None) -> np.ndarray:
+    """(n,) the smallest node of each node's component, for edges (a, b) (starting from `label`).
+
+    Union by hooking every root onto the smallest root it is linked to, then path halving until
+    every node points at its root; a few rounds of a handful of array passes, no per-edge Python.
+    """
+    label = np.arange(n) if label is None else label.copy()
+    while len(a):
+        la, lb = np.take(label, a), np.take(label, b)
+        hi = np.maximum(la, lb)
+        np.minimum(la, lb, out=la)
+        link = la != hi
+        if not link.any():
+            break
+        np.minimum.at(label, np.compress(link, hi), np.compress(link, la))
+        while True:
+            up = np.take(label, label)
+            if np.array_equal(up, label):
+                break
+            label = up
+        a, b = np.compress(link, a), np.compress(link, b)
+    return label
 
 
 def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -> tuple[float, np.ndarray]:
