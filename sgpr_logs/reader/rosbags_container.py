@@ -59,10 +59,17 @@ class RosbagsContainer:
         return (self._reader.start_time, self._reader.end_time)
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
+        """The messages of the topics in file order, read (and decompressed) one step ahead on a
+        worker thread while the caller decodes."""
+        from sgpr_logs.reader.read_ahead import read_ahead
+
         wanted = set(topics)
         conns = [c for c in self._reader.connections if c.topic in wanted]
         if not conns:
             return
+        yield from read_ahead(lambda: self._messages(conns), depth=16)
+
+    def _messages(self, conns: list) -> Iterator[RawMessage]:
         it = self._reader.messages(connections=conns)
         while True:
             try:
