@@ -221,13 +221,13 @@ def build_graph(
     # of a C-contiguous array many times faster than columns of an (N, 3) array.
     xt = np.ascontiguousarray(xyz[:, :3].T)
     raw_class, instance = label_map.split(labels)
-    node = label_map.node_table[raw_class]
-    ground = label_map.ground_table[raw_class]
+    node = np.take(label_map.node_table, raw_class)
+    ground = np.take(label_map.ground_table, raw_class)
     if not np.isfinite(xt).all():  # Scan rows are finite already; arrays from elsewhere may not be
         finite = np.isfinite(xt).all(axis=0)
         node = np.where(finite, node, -1)
         ground &= finite
-    height, rotation = _ground_plane(xt, np.flatnonzero(ground), config)
+    height, rotation = _ground_plane(xt, ground, config)
 
     idx = np.flatnonzero(node >= 0)
     if idx.size == 0:
@@ -315,40 +315,46 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
 
     order, first = _sort_cells(cells)
     n_cells = len(first)
-    q = np.take(scaled, order, axis=1)
-    # per cell: box low corner, high corner and a representative point, as one (9, cells) array
-    box = np.empty((9, n_cells))
-    np.minimum.reduceat(q, first, axis=1, out=box[0:3])
-    np.maximum.reduceat(q, first, axis=1, out=box[3:6])
-    np.take(q, first, axis=1, out=box[6:9])
+    first_point = np.take(order, first)
+    rep = np.take(scaled, first_point, axis=1)  # a representative point of each cell
 
-    a, b = _cell_pairs(np.take(cells, np.take(order, first), axis=1))
-    box_a, box_b = np.take(box, a, axis=1), np.take(box, b, axis=1)
-    u = box_a[0:3] - box_b[3:6]  # lo_a - hi_b
-    v = box_b[0:3] - box_a[3:6]  # lo_b - hi_a
-    gap = np.maximum(u, v)
-    np.maximum(gap, 0.0, out=gap)
-    near = _sq_norm(gap) <= 1.0
-    # farthest corners: max(hi_a - lo_b, hi_b - lo_a) = -min(u, v), the same squared
-    np.minimum(u, v, out=u)
-    d_rep = box_a[6:9] - box_b[6:9]
-    certain = near & ((_sq_norm(u) <= 1.0) | (_sq_norm(d_rep) <= 1.0))
-    label = _components(n_cells, np.compress(certain, a), np.compress(certain, b))
-
-    undecided = near & ~certain
-    ua, ub = np.compress(undecided, a), np.compress(undecided, b)
+    # Cells whose representatives lie within 1 are joined at once. This covers every pair whose
+    # boxes lie wholly within 1 of each other (then so do the representatives, rounding included).
+    a, b = _cell_pairs(np.take(cells, first_point, axis=1))
+    joined = _sq_norm(np.take(rep, a, axis=1) - np.take(rep, b, axis=1)) <= 1.0
+    label = _components(n_cells, np.compress(joined, a), np.compress(joined, b))
+    # The other pairs matter only where they still link different components and their point
+    # boxes come within 1; those few are decided point by point.
+    ua, ub = np.compress(~joined, a), np.compress(~joined, b)
     open_pair = np.take(label, ua) != np.take(label, ub)
     ua, ub = np.compress(open_pair, ua), np.compress(open_pair, ub)
+    counts = np.diff(np.append(first, n))
     if len(ua):
-        counts = np.diff(np.append(first, n))
-        linked = _pairs_within_one(ua, ub, first, counts, q, box)
+        # low and high corner of the points of each cell of these pairs (the others are not read)
+        box = np.empty((6, n_cells))
+        used = np.zeros(n_cells, dtype=bool)
+        used[ua] = True
+        used[ub] = True
+        used = np.flatnonzero(used)
+        size = np.take(counts, used)
+        pts = np.take(scaled, np.take(order, _ranges(np.take(first, used), size)), axis=1)
+        starts = np.cumsum(size) - size
+        box[0:3, used] = np.minimum.reduceat(pts, starts, axis=1)
+        box[3:6, used] = np.maximum.reduceat(pts, starts, axis=1)
+        box_a, box_b = np.take(box, ua, axis=1), np.take(box, ub, axis=1)
+        gap = np.maximum(box_a[0:3] - box_b[3:6], box_b[0:3] - box_a[3:6])
+        np.maximum(gap, 0.0, out=gap)
+        near = _sq_norm(gap) <= 1.0
+        ua, ub = np.compress(near, ua), np.compress(near, ub)
+    if len(ua):
+        linked = _pairs_within_one(ua, ub, first, counts, order, scaled, box)
         if linked.any():
             label = _components(n_cells, np.compress(linked, ua), np.compress(linked, ub), label)
 
     is_root = label == np.arange(n_cells)
     ids = np.cumsum(is_root) - 1  # components numbered by their smallest cell
     out = np.empty(n, dtype=np.int64)
-    out[order] = np.repeat(np.take(ids, label), np.diff(np.append(first, n)))
+    out[order] = np.repeat(np.take(ids, label), counts)
     return out
 
 
@@ -437,9 +443,18 @@ _CROSS_CHUNK = 1 << 20  # point pairs compared at once (bounds the memory of the
 
 
 def _pairs_within_one(
-    ua: np.ndarray, ub: np.ndarray, first: np.ndarray, counts: np.ndarray, q: np.ndarray, box: np.ndarray
+    ua: np.ndarray,
+    ub: np.ndarray,
+    first: np.ndarray,
+    counts: np.ndarray,
+    order: np.ndarray,
+    q: np.ndarray,
+    box: np.ndarray,
 ) -> np.ndarray:
     """(m,) bool: cells `ua[k]` and `ub[k]` hold two points within 1 of each other.
+
+    Cell `c` holds the points `order[first[c]:first[c] + counts[c]]` of the (3, N) rows `q`;
+    `box` is (6, cells), the low and high corners of each cell's points.
 
     Only points within 1 of the other cell's box can be such a pair, so all pairs of those
     (usually few) points are compared, in chunks of about `_CROSS_CHUNK` distances. Pairs are
@@ -448,9 +463,8 @@ def _pairs_within_one(
     m = len(ua)
     cells, others = np.concatenate([ua, ub]), np.concatenate([ub, ua])
     reps = np.take(counts, cells)
-    ends = np.cumsum(reps)
     pair = np.repeat(np.arange(2 * m), reps)
-    idx = np.arange(int(ends[-1])) - np.repeat(ends - reps - np.take(first, cells), reps)
+    idx = np.take(order, _ranges(np.take(first, cells), reps))
     p = np.take(q, idx, axis=1)
     other_box = np.take(box, np.take(others, pair), axis=1)
     d = np.maximum(other_box[0:3] - p, p - other_box[3:6])
@@ -516,14 +530,15 @@ def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -
     `ground_max_tilt_deg` are rejected.
     """
     xt = np.ascontiguousarray(np.asarray(ground_xyz).reshape(-1, 3).T)
-    return _ground_plane(xt, np.arange(xt.shape[1]), _DEFAULT_CONFIG if config is None else config)
+    config = _DEFAULT_CONFIG if config is None else config
+    return _ground_plane(xt, np.ones(xt.shape[1], dtype=bool), config)
 
 
-def _ground_plane(xt: np.ndarray, candidates: np.ndarray, config: GraphConfig) -> tuple[float, np.ndarray]:
-    """`estimate_ground` of the points `candidates` of the (3, N) rows `xt`."""
+def _ground_plane(xt: np.ndarray, ground: np.ndarray, config: GraphConfig) -> tuple[float, np.ndarray]:
+    """`estimate_ground` of the points of the (3, N) rows `xt` where the (N,) mask `ground` is set."""
     identity = np.eye(3)
-    x, y = np.take(xt[0], candidates), np.take(xt[1], candidates)
-    near = np.compress(x * x + y * y <= config.ground_radius_m**2, candidates)
+    x, y = xt[0], xt[1]
+    near = np.flatnonzero((x * x + y * y <= config.ground_radius_m**2) & ground)
     if len(near) < max(config.ground_min_points, 3):
         return float("nan"), identity
     rng = np.random.default_rng(config.seed)
@@ -550,7 +565,10 @@ def _ground_plane(xt: np.ndarray, candidates: np.ndarray, config: GraphConfig) -
         if inl.shape[1] < 3:
             break
         centre = inl.mean(axis=1)
-        _, vecs = np.linalg.eigh(np.cov(inl))
+        spread = inl - centre[:, None]
+        cov = np.dot(spread, spread.T)  # np.cov(inl), without its argument handling
+        cov *= 1.0 / (inl.shape[1] - 1)
+        _, vecs = np.linalg.eigh(cov)
         n = vecs[:, 0] * (1.0 if vecs[2, 0] >= 0 else -1.0)
         d = -float(n @ centre)
     if n[2] < min_nz:
