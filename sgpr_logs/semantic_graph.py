@@ -38,6 +38,7 @@ AUTHORS_TOLERANCE_M: tuple[float, ...] = (0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 0.5, 2.0
 AUTHORS_MIN_POINTS: tuple[int, ...] = (100, 100, 100, 300, 300, 300, 100, 200, 50, 300, 100, 50)
 _CELL = 1.0 / math.sqrt(3.0)  # cell edge in tolerance units: a cell's diagonal is exactly 1
 _GROUND_SAMPLE = 4096  # ground points used for the plane (seeded subsample)
+_KEY_BOUND = 2.0**62  # packed int64 keys stay below this; larger extents take slower exact paths
 
 
 @dataclass(frozen=True)
@@ -217,22 +218,19 @@ def build_graph(
         raise LabelError(
             f"{labels.size} labels for {len(xyz)} points", option="--label-topic or --label-field"
         )
-    # Points as (3, N) rows throughout: numpy reduces and gathers (np.take / np.compress) rows
-    # of a C-contiguous array many times faster than columns of an (N, 3) array.
-    xt = np.ascontiguousarray(xyz[:, :3].T)
     raw_class, instance = label_map.split(labels)
     node = np.take(label_map.node_table, raw_class)
     ground = np.take(label_map.ground_table, raw_class)
-    if not np.isfinite(xt).all():  # Scan rows are finite already; arrays from elsewhere may not be
-        finite = np.isfinite(xt).all(axis=0)
+    if not np.isfinite(xyz[:, :3]).all():  # Scan rows are finite already; other arrays may not be
+        finite = np.isfinite(xyz[:, :3]).all(axis=1)
         node = np.where(finite, node, -1)
         ground &= finite
-    height, rotation = _ground_plane(xt, ground, config)
+    height, rotation = _ground_plane(xyz, ground, config)
 
     idx = np.flatnonzero(node >= 0)
     if idx.size == 0:
         return replace(SemanticGraph.empty(), ground_height=height, gravity_rotation=rotation)
-    rows = np.take(xt, idx, axis=1).astype(np.float64)
+    rows = _rows(xyz, idx)
     cls = np.take(node, idx).astype(np.int64)
     inst = np.take(instance, idx)
 
@@ -252,10 +250,11 @@ def build_graph(
         cluster[e_idx] = comp
         n_euclid = int(comp.max()) + 1
     i_idx = np.flatnonzero(by_instance)
-    if i_idx.size:
+    if i_idx.size:  # one cluster per (class, instance id), numbered in that order
         key = (np.take(cls, i_idx) << 32) | np.take(inst, i_idx).astype(np.int64)
-        _, inv = np.unique(key, return_inverse=True)
-        cluster[i_idx] = inv.reshape(-1) + n_euclid
+        order, first = _sort_runs(key, float(NUM_NODE_CLASSES) * 2.0**32)
+        runs = np.diff(np.append(first, len(order)))
+        cluster[np.take(i_idx, order)] = np.repeat(np.arange(n_euclid, n_euclid + len(first)), runs)
 
     n_clusters = int(cluster.max()) + 1
     counts = np.bincount(cluster, minlength=n_clusters)
@@ -273,6 +272,16 @@ def build_graph(
     classes, counts = cluster_class[kept], counts[kept]
     order = node_order(classes, centroids, counts, config.max_nodes)
     return SemanticGraph(classes[order], centroids[order].astype(np.float32), counts[order], height, rotation)
+
+
+def _rows(xyz: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(3, len(idx)) C-contiguous float64 rows of the points `idx` of the (N, >= 3) array `xyz`.
+
+    The clustering works on rows: numpy reduces and gathers (np.take / np.compress) rows of a
+    C-contiguous array many times faster than columns of an (N, 3) array. Gathering the points
+    first and transposing only those is cheaper than transposing the whole scan.
+    """
+    return np.take(xyz, idx, axis=0)[:, :3].T.astype(np.float64, order="C")
 
 
 def node_order(classes: np.ndarray, centroids: np.ndarray, counts: np.ndarray, max_nodes: int) -> np.ndarray:
@@ -360,25 +369,40 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
 
 def _sort_cells(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(order, first): points sorted by cell, and the sorted position where each cell starts."""
-    n = cells.shape[1]
     dims = cells.max(axis=1) + 1
     volume = float(dims[0]) * float(dims[1]) * float(dims[2])
+    if volume < _KEY_BOUND:
+        return _sort_runs((cells[0] * dims[1] + cells[1]) * dims[2] + cells[2], volume)
+    # points spread over kilometres at a small tolerance: sort the cell rows instead
+    order = np.lexsort((cells[2], cells[1], cells[0]))
+    sc = np.take(cells, order, axis=1)
+    return order, _run_starts((sc[:, 1:] != sc[:, :-1]).any(axis=0))
+
+
+def _sort_runs(key: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """(order, first): a sort of the (N,) int64 keys in [0, bound), where each run of one key starts.
+
+    Key and position are packed into one int64 where they fit: a plain (SIMD) sort of those is
+    about twice as fast as an argsort. Equal keys may come in any order.
+    """
+    n = len(key)
     bits = max(n - 1, 1).bit_length()
-    if volume * 2.0**bits < 2.0**62:
-        # cell key and point index in one int64: a plain sort (SIMD) is twice as fast as argsort
-        key = (cells[0] * dims[1] + cells[1]) * dims[2] + cells[2]
+    if bound * 2.0**bits < _KEY_BOUND:
         packed = (key << bits) | np.arange(n)
         packed.sort()
         order = packed & ((1 << bits) - 1)
         packed >>= bits
-        new_cell = packed[1:] != packed[:-1]
-    else:  # points spread over kilometres at a small tolerance: sort the cell rows instead
-        order = np.lexsort((cells[2], cells[1], cells[0]))
-        sc = np.take(cells, order, axis=1)
-        new_cell = (sc[:, 1:] != sc[:, :-1]).any(axis=0)
-    first = np.flatnonzero(new_cell)
+    else:
+        order = np.argsort(key)
+        packed = np.take(key, order)
+    return order, _run_starts(packed[1:] != packed[:-1])
+
+
+def _run_starts(changed: np.ndarray) -> np.ndarray:
+    """[0, i + 1 for each i where changed[i]]: where the runs of a sorted sequence start."""
+    first = np.flatnonzero(changed)
     first += 1
-    return order, np.concatenate([np.zeros(1, dtype=first.dtype), first])
+    return np.concatenate([np.zeros(1, dtype=first.dtype), first])
 
 
 # Neighbour columns (dx, dy) of a cell column, forward half: each unordered pair of columns once.
@@ -394,7 +418,7 @@ def _cell_pairs(cell_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     n = cell_xyz.shape[1]
     stride = int(cell_xyz[1].max()) + 3  # y + dy never wraps into another x
-    if (float(cell_xyz[0].max()) + 3.0) * stride >= 2.0**62:
+    if (float(cell_xyz[0].max()) + 3.0) * stride >= _KEY_BOUND:
         pairs = cKDTree(cell_xyz.T.astype(np.float64)).query_pairs(2.0, p=np.inf, output_type="ndarray")
         return np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
     col = cell_xyz[0] * stride + cell_xyz[1]  # non-decreasing
@@ -529,22 +553,22 @@ def estimate_ground(ground_xyz: np.ndarray, config: GraphConfig | None = None) -
     twice, all on a seeded subsample of at most 4096 points. Planes tilted more than
     `ground_max_tilt_deg` are rejected.
     """
-    xt = np.ascontiguousarray(np.asarray(ground_xyz).reshape(-1, 3).T)
+    xyz = np.asarray(ground_xyz).reshape(-1, 3)
     config = _DEFAULT_CONFIG if config is None else config
-    return _ground_plane(xt, np.ones(xt.shape[1], dtype=bool), config)
+    return _ground_plane(xyz, np.ones(len(xyz), dtype=bool), config)
 
 
-def _ground_plane(xt: np.ndarray, ground: np.ndarray, config: GraphConfig) -> tuple[float, np.ndarray]:
-    """`estimate_ground` of the points of the (3, N) rows `xt` where the (N,) mask `ground` is set."""
+def _ground_plane(xyz: np.ndarray, ground: np.ndarray, config: GraphConfig) -> tuple[float, np.ndarray]:
+    """`estimate_ground` of the points of the (N, >= 3) array `xyz` where the (N,) mask `ground` is set."""
     identity = np.eye(3)
-    x, y = xt[0], xt[1]
+    x, y = xyz[:, 0], xyz[:, 1]
     near = np.flatnonzero((x * x + y * y <= config.ground_radius_m**2) & ground)
     if len(near) < max(config.ground_min_points, 3):
         return float("nan"), identity
     rng = np.random.default_rng(config.seed)
     if len(near) > _GROUND_SAMPLE:  # a seeded subsample is plenty for three plane parameters
         near = np.take(near, np.sort(rng.choice(len(near), size=_GROUND_SAMPLE, replace=False)))
-    p = np.take(xt, near, axis=1).astype(np.float64)
+    p = _rows(xyz, near)
     tri = p[:, rng.integers(0, p.shape[1], size=(3, 64))]  # (3 xyz, 3 corners, 64 hypotheses)
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], axis=0)
     length = np.sqrt(_sq_norm(normals))
