@@ -299,3 +299,68 @@ def test_exact_check_in_small_chunks_gives_the_same_clusters(monkeypatch):
         return sorted((frozenset(np.flatnonzero(lab == c).tolist()) for c in np.unique(lab)), key=min)
 
     assert as_sets(got) == as_sets(expected) == brute_force(points, groups, tol)
+
+
+def test_slow_paths_for_huge_extents_give_the_same_clusters(monkeypatch):
+    """Keys that would overflow packed int64 take lexsort / argsort / a Chebyshev tree instead."""
+    import sgpr_logs.semantic_graph as sg
+
+    rng = np.random.default_rng(5)
+    n = 2500
+    centres = rng.uniform(-6, 6, size=(20, 3))
+    points = centres[rng.integers(0, 20, n)] + rng.normal(0, 0.6, size=(n, 3))
+    groups = rng.integers(0, 3, n)
+    tol = np.array([0.3, 0.5, 0.2])
+    fast = euclidean_clusters(points, groups, tol)
+    xyz, labels = street()
+    inst = np.where(labels == CAR, 1 + np.arange(len(labels)) // 300, 0).astype(np.uint32)
+    graph = build_graph(xyz, labels | (inst << 16))
+    monkeypatch.setattr(sg, "_KEY_BOUND", 1.0)
+    slow = euclidean_clusters(points, groups, tol)
+    np.testing.assert_array_equal(slow, fast)  # same cluster numbering too
+    assert sorted((frozenset(np.flatnonzero(slow == c).tolist()) for c in np.unique(slow)), key=min) == (
+        brute_force(points, groups, tol)
+    )
+    assert_same_graph(build_graph(xyz, labels | (inst << 16)), graph, atol=0)
+
+
+def test_cell_pairs_are_all_cells_within_2_on_every_axis():
+    from sgpr_logs.semantic_graph import _cell_pairs
+
+    rng = np.random.default_rng(2)
+    for spread, n in ((4, 150), (12, 800), (40, 400)):
+        cells = np.unique(rng.integers(0, [spread, spread, 2 * spread], size=(n, 3)), axis=0)  # sorted
+        a, b = _cell_pairs(np.ascontiguousarray(cells.T))
+        assert (a < b).all()
+        cheb = np.abs(cells[:, None, :] - cells[None, :, :]).max(axis=2)
+        want_a, want_b = np.nonzero(np.triu(cheb <= 2, k=1))  # row-major: sorted by (a, b)
+        order = np.lexsort((b, a))
+        np.testing.assert_array_equal(a[order], want_a)
+        np.testing.assert_array_equal(b[order], want_b)
+
+
+def test_components_match_scipy_and_number_by_smallest_node():
+    from sgpr_logs.semantic_graph import _components
+
+    rng = np.random.default_rng(4)
+    for n, m in ((1, 0), (50, 0), (200, 150), (500, 2000), (300, 299)):
+        if n == 300:  # a long chain in a shuffled order: many rounds of hooking
+            perm = rng.permutation(n)
+            a, b = perm[:-1], perm[1:]
+        else:
+            a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+        label = _components(n, a, b)
+        graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+        count, want = connected_components(graph, directed=False)
+        assert len(np.unique(label)) == count
+        assert (label <= np.arange(n)).all() and (label[label] == label).all()
+        np.testing.assert_array_equal(np.unique(label, return_inverse=True)[1].reshape(-1), want)
+
+
+def test_points_with_extra_columns_or_float64_give_the_same_graph():
+    xyz, labels = street()
+    g = build_graph(xyz, labels)
+    with_intensity = np.column_stack([xyz, np.ones(len(xyz), np.float32)])
+    assert_same_graph(build_graph(with_intensity, labels), g, atol=0)
+    assert_same_graph(build_graph(xyz.astype(np.float64), labels), g, atol=0)
+    assert build_graph(np.asfortranarray(xyz), labels).num_nodes == g.num_nodes
