@@ -1,6 +1,7 @@
 """Time `build_graph` on real ~120k-point HDL-64E scans, one thread.
 
     python benchmarks/bench_graph.py [--data ../shared/data] [--repeats 20]
+        [--log DRIVE.mcap [--clouds 30] [--every 30]]
 
 Two sets of real KITTI sequence 00 scans:
 - semantickitti/seq00 (frames 52, 88, 850) with their SemanticKITTI ground-truth labels;
@@ -9,6 +10,11 @@ Two sets of real KITTI sequence 00 scans:
   their 3 m x 3 m ground tile (a fixed hash of the tile picks building, vegetation, car, fence,
   trunk, pole or traffic-sign in about SemanticKITTI's proportions). Harder than real labels:
   the small-tolerance classes (0.2 m) cover whole tiles of dense near-range points.
+
+With `--log`, also clouds of a recorded drive (e.g. the simulated 64-beam drive of
+`sgpr-logs detect`'s speed target): every `--every`-th cloud, `--clouds` of them, read with the
+log reader and built with the defaults `sgpr-logs detect` uses (GraphConfig(), the SemanticKITTI
+label map). Their mean is the cost per keyframe.
 
 Prints, per scan, the median wall time and the median CPU time of the process (less sensitive
 to other load on the machine), and the median over all scans of each set. Target: < 30 ms.
@@ -60,21 +66,44 @@ def time_scan(xyz: np.ndarray, labels: np.ndarray, repeats: int) -> tuple[float,
     return statistics.median(wall) * 1e3, statistics.median(cpu) * 1e3, g.num_nodes
 
 
-def report(name: str, scans: list[tuple[str, np.ndarray, np.ndarray]], repeats: int) -> None:
+def report(
+    name: str, scans: list[tuple[str, np.ndarray, np.ndarray]], repeats: int, quiet: bool = False
+) -> None:
     print(f"\n{name}")
     walls, cpus = [], []
     for frame, xyz, labels in scans:
         wall, cpu, nodes = time_scan(xyz, labels, repeats)
         walls.append(wall)
         cpus.append(cpu)
-        print(f"  {frame}  {len(xyz):>7} points  {nodes:>3} nodes  wall {wall:6.1f} ms  cpu {cpu:6.1f} ms")
-    print(f"  median per scan: wall {statistics.median(walls):.1f} ms, cpu {statistics.median(cpus):.1f} ms")
+        line = f"  {frame}  {len(xyz):>7} points  {nodes:>3} nodes  wall {wall:6.1f} ms  cpu {cpu:6.1f} ms"
+        if not quiet:
+            print(line)
+    print(f"  median per scan: wall {statistics.median(walls):.2f} ms, cpu {statistics.median(cpus):.2f} ms")
+    if quiet:
+        print(f"  mean per scan: wall {statistics.mean(walls):.2f} ms, cpu {statistics.mean(cpus):.2f} ms")
+
+
+def drive_clouds(path: Path, count: int, every: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Every `every`-th cloud of a log, `count` of them, as the pipeline reads them."""
+    from sgpr_logs.reader.log import open_log
+
+    out = []
+    with open_log(path) as log:
+        for i, scan in enumerate(log.scans()):
+            if i % every == 0:
+                out.append((f"cloud {i:>5}", np.asarray(scan.xyz), np.asarray(scan.labels)))
+                if len(out) == count:
+                    break
+    return out
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--log", type=Path, help="also time clouds of this recorded drive")
+    parser.add_argument("--clouds", type=int, default=30, help="clouds of --log to time")
+    parser.add_argument("--every", type=int, default=30, help="take every n-th cloud of --log")
     args = parser.parse_args()
 
     sk = args.data / "semantickitti" / "seq00"
@@ -90,7 +119,8 @@ def main() -> int:
     for f in sorted((args.data / "kitti" / "seq00" / "velodyne").glob("*.bin")):
         xyz = np.fromfile(f, dtype=np.float32).reshape(-1, 4)[:, :3]
         raw.append((f.stem, xyz, synthetic_labels(xyz)))
-    if not labelled and not raw:
+    drive = drive_clouds(args.log, args.clouds, args.every) if args.log else []
+    if not labelled and not raw and not drive:
         print(f"no scans under {args.data}", file=sys.stderr)
         return 1
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -100,6 +130,8 @@ def main() -> int:
         report("SemanticKITTI seq 00, ground-truth labels", labelled, args.repeats)
     if raw:
         report("KITTI seq 00 velodyne, fixed synthetic labels", raw, args.repeats)
+    if drive:
+        report(f"{args.log.name}: {len(drive)} clouds, every {args.every}th", drive, args.repeats, quiet=True)
     print("\ntarget: < 30 ms per scan")
     return 0
 

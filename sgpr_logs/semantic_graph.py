@@ -8,12 +8,13 @@ they lie within the class tolerance, clusters are the connected components), the
    are moved apart so that they never touch. One pass then clusters all classes at once.
 2. Points are hashed into cells of edge 1/sqrt(3): any two points of a cell lie within 1, so a cell
    is joined whole. Points within 1 of each other lie in cells at most 2 apart on each axis.
-3. Candidate cell pairs (Chebyshev distance <= 2, from a cKDTree on the occupied cells) whose point
-   bounding boxes are more than 1 apart are dropped; pairs whose boxes lie wholly within 1, or
-   whose representative points do, are joined at once.
-4. Only the pairs left undecided that still link different components need points: of each such
-   pair, the points within 1 of the partner cell's box are compared with each other (a handful
-   per pair, all pairs in one vectorised batch), and `connected_components` gives the clusters.
+3. Candidate cell pairs are those within 2 cells on every axis (neighbour cell columns looked up
+   by key, no tree). Pairs whose representative points lie within 1 are joined at once; that
+   covers every pair whose point boxes lie wholly within 1 of each other.
+4. Only the other pairs that still link different components and whose point boxes come within
+   1 need points: of each such pair (a few percent), the points within 1 of the partner cell's box
+   are compared with each other, all pairs in one vectorised batch. Components come from an
+   array union-find (hooking onto the smallest root, then pointer jumping), not a sparse matrix.
 
 No approximation is made: the result depends neither on the grid origin nor on the point order,
 so rotating a scan rotates the centroids and changes nothing else. Vehicles are split by their
