@@ -320,7 +320,8 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
         return np.zeros(0, dtype=np.int64)
     scaled = rows * np.take(1.0 / tolerance, groups)
     scaled -= scaled.min(axis=1)[:, None]
-    cells = np.multiply(scaled, 1.0 / _CELL, order="C").astype(np.int64)  # >= 0: truncation is floor
+    cells = np.empty(scaled.shape, dtype=np.int64)
+    np.multiply(scaled, 1.0 / _CELL, out=cells, casting="unsafe")  # >= 0: truncation is floor
     cells[0] += groups * (int(cells[0].max()) + 8)  # classes side by side, never within reach
 
     order, first = _sort_cells(cells)
@@ -373,7 +374,11 @@ def _sort_cells(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     dims = cells.max(axis=1) + 1
     volume = float(dims[0]) * float(dims[1]) * float(dims[2])
     if volume < _KEY_BOUND:
-        return _sort_runs((cells[0] * dims[1] + cells[1]) * dims[2] + cells[2], volume)
+        key = cells[0] * dims[1]
+        key += cells[1]
+        key *= dims[2]
+        key += cells[2]
+        return _sort_runs(key, volume)
     # points spread over kilometres at a small tolerance: sort the cell rows instead
     order = np.lexsort((cells[2], cells[1], cells[0]))
     sc = np.take(cells, order, axis=1)
@@ -389,7 +394,8 @@ def _sort_runs(key: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
     n = len(key)
     bits = max(n - 1, 1).bit_length()
     if bound * 2.0**bits < _KEY_BOUND:
-        packed = (key << bits) | np.arange(n)
+        packed = key << bits
+        packed |= np.arange(n)
         packed.sort()
         order = packed & ((1 << bits) - 1)
         packed >>= bits
