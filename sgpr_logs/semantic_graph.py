@@ -231,7 +231,6 @@ def build_graph(
     idx = np.flatnonzero(node >= 0)
     if idx.size == 0:
         return replace(SemanticGraph.empty(), ground_height=height, gravity_rotation=rotation)
-    rows = _rows(xyz, idx)
     cls = np.take(node, idx).astype(np.int64)
     inst = np.take(instance, idx)
 
@@ -241,21 +240,28 @@ def build_graph(
     split[list(config.instance_classes)] = True
     split &= np.bincount(np.compress(has_id, cls), minlength=NUM_NODE_CLASSES) > 0
     by_instance = np.take(split, cls) & has_id
+    # Points clustered by distance first, then those split by instance, each in scan order (so
+    # every cluster's centroid sums its points in scan order).
+    i_idx = np.flatnonzero(by_instance)
+    n_e = len(idx) - len(i_idx)
+    if len(i_idx):
+        e_idx = np.flatnonzero(~by_instance)
+        inst = np.take(inst, i_idx)
+        perm = np.concatenate([e_idx, i_idx])
+        idx, cls = np.take(idx, perm), np.take(cls, perm)
+    rows = _rows(xyz, idx)
 
     cluster = np.empty(len(idx), dtype=np.int64)
-    e_idx = np.flatnonzero(~by_instance)
     tol = np.asarray(config.tolerance_m, dtype=np.float64)
     n_euclid = 0
-    if e_idx.size:
-        comp = _euclidean_clusters(np.take(rows, e_idx, axis=1), np.take(cls, e_idx), tol)
-        cluster[e_idx] = comp
-        n_euclid = int(comp.max()) + 1
-    i_idx = np.flatnonzero(by_instance)
-    if i_idx.size:  # one cluster per (class, instance id), numbered in that order
-        key = (np.take(cls, i_idx) << 32) | np.take(inst, i_idx).astype(np.int64)
+    if n_e:
+        cluster[:n_e] = _euclidean_clusters(rows[:, :n_e], cls[:n_e], tol)
+        n_euclid = int(cluster[:n_e].max()) + 1
+    if len(i_idx):  # one cluster per (class, instance id), numbered in that order
+        key = (cls[n_e:] << 32) | inst.astype(np.int64)
         order, first = _sort_runs(key, float(NUM_NODE_CLASSES) * 2.0**32)
         runs = np.diff(np.append(first, len(order)))
-        cluster[np.take(i_idx, order)] = np.repeat(np.arange(n_euclid, n_euclid + len(first)), runs)
+        cluster[n_e + order] = np.repeat(np.arange(n_euclid, n_euclid + len(first)), runs)
 
     n_clusters = int(cluster.max()) + 1
     counts = np.bincount(cluster, minlength=n_clusters)
@@ -314,7 +320,7 @@ def euclidean_clusters(points: np.ndarray, groups: np.ndarray, tolerance: np.nda
 
 
 def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
-    """`euclidean_clusters` of (3, N) C-contiguous float64 rows."""
+    """`euclidean_clusters` of (3, N) float64 rows (each row contiguous)."""
     n = rows.shape[1]
     if n == 0:
         return np.zeros(0, dtype=np.int64)
