@@ -219,6 +219,8 @@ def build_graph(
         raise LabelError(
             f"{labels.size} labels for {len(xyz)} points", option="--label-topic or --label-field"
         )
+    if not xyz.flags.c_contiguous:  # e.g. the xyz columns of KITTI's (N, 4): np.take would copy it twice
+        xyz = np.ascontiguousarray(xyz[:, :3])
     raw_class, instance = label_map.split(labels)
     node = np.take(label_map.node_table, raw_class)
     ground = np.take(label_map.ground_table, raw_class)
