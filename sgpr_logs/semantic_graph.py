@@ -351,10 +351,10 @@ def _euclidean_clusters(rows: np.ndarray, groups: np.ndarray, tolerance: np.ndar
     if len(ua):
         # low and high corner of the points of each cell of these pairs (the others are not read)
         box = np.empty((6, n_cells))
-        used = np.zeros(n_cells, dtype=bool)
-        used[ua] = True
-        used[ub] = True
-        used = np.flatnonzero(used)
+        in_pair = np.zeros(n_cells, dtype=bool)
+        in_pair[ua] = True
+        in_pair[ub] = True
+        used = np.flatnonzero(in_pair)
         size = np.take(counts, used)
         pts = np.take(scaled, np.take(order, _ranges(np.take(first, used), size)), axis=1)
         starts = np.cumsum(size) - size
@@ -439,9 +439,7 @@ def _cell_pairs(cell_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     col = cell_xyz[0] * stride + cell_xyz[1]  # non-decreasing
     z = cell_xyz[2]
     same = col[1:] == col[:-1]
-    starts = np.flatnonzero(~same)
-    starts += 1
-    starts = np.concatenate([np.zeros(1, dtype=starts.dtype), starts])
+    starts = _run_starts(~same)
     sizes = np.diff(np.append(starts, n))
     keys = np.take(col, starts)
     wanted = (keys + np.array([dx * stride + dy for dx, dy in _FORWARD_COLUMNS])[:, None]).ravel()
