@@ -30,7 +30,8 @@ t0 = time.perf_counter()
 res = run_detection(sys.argv[1], output_dir=sys.argv[2], **opts)
 wall = time.perf_counter() - t0
 print(json.dumps({"summary": res.summary, "wall_s": wall,
-                  "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}))
+                  "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                  "children_maxrss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0}))
 """
 
 
@@ -102,13 +103,49 @@ def truncate(src: Path, dst: Path, seconds: float) -> None:
     tmp.rename(dst)
 
 
+def _tree_pss_mb(pid: int) -> float | None:
+    """Proportional set size of a process and all its descendants (Linux): shared pages counted
+    once across them, so forked workers are not counted twice. None where /proc cannot say."""
+    total_kb, todo, seen = 0, [pid], set()
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        try:
+            for line in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total_kb += int(line.split()[1])
+                    break
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except (OSError, ValueError):
+            if p == pid:
+                return None
+    return total_kb / 1024.0
+
+
 def run_child(log: Path, out: Path, opts: dict) -> dict:
-    proc = subprocess.run(
-        [sys.executable, "-c", CHILD, str(log), str(out), json.dumps(opts)], capture_output=True, text=True
+    """One detect run in a fresh process; `process_s` is its whole life, imports included, and
+    `peak_pss_mb` the largest memory of it and its workers together, sampled every 0.2 s."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(log), str(out), json.dumps(opts)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
+    peak = None
+    while proc.poll() is None:
+        now = _tree_pss_mb(proc.pid)
+        if now is not None:
+            peak = now if peak is None else max(peak, now)
+        time.sleep(0.2)
+    stdout, stderr = proc.communicate()
+    process_s = time.perf_counter() - t0
     if proc.returncode != 0:
-        sys.exit(f"detect failed on {log}:\n{proc.stderr[-3000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+        sys.exit(f"detect failed on {log}:\n{stderr[-3000:]}")
+    return {**json.loads(stdout.strip().splitlines()[-1]), "process_s": process_s, "peak_pss_mb": peak}
 
 
 def default_weights() -> str | None:
@@ -135,6 +172,7 @@ def main() -> None:
     ap.add_argument("--simulate-only", action="store_true")
     ap.add_argument("--weights", default=None, help="model weights (default: shipped, else the authors')")
     ap.add_argument("--keyframe-distance", type=float, default=None, help="keyframe spacing (default 1 m)")
+    ap.add_argument("--workers", type=int, default=None, help="graph worker processes (default: detect's)")
     args = ap.parse_args()
     full = SCRATCH / f"drive_seed{SEED}_{args.minutes:g}min.mcap"
     if not full.is_file():
@@ -147,6 +185,8 @@ def main() -> None:
     opts: dict = {"weights": args.weights or default_weights()}
     if args.keyframe_distance:
         opts["keyframe_distance_m"] = args.keyframe_distance
+    if args.workers is not None:
+        opts["workers"] = args.workers
     print(f"options: {opts}")
     rows = []
     for seconds in lengths:
@@ -164,16 +204,24 @@ def main() -> None:
         for stage, sec in s["seconds"].items():
             print(f"  {stage:<10} {sec:8.2f} s")
         dur = s["log_duration_s"]
+        print(f"  {'detect':<10} {r['wall_s']:8.2f} s (run_detection)")
         print(
-            f"  {'total':<10} {r['wall_s']:8.2f} s for {dur:.1f} s of drive: "
-            f"{dur / r['wall_s']:.1f}x faster than real time"
+            f"  {'process':<10} {r['process_s']:8.2f} s for {dur:.1f} s of drive, interpreter and imports "
+            f"included: {dur / r['process_s']:.1f}x faster than real time"
         )
-        print(f"  peak RSS   {r['ru_maxrss_mb']:8.0f} MB")
-    print("\nlength_s  keyframes  wall_s  x_real_time  peak_rss_mb")
-    for _seconds, s, r in rows:
+        pss = r["peak_pss_mb"]
         print(
-            f"{s['log_duration_s']:8.1f}  {s['keyframes']:9d}  {r['wall_s']:6.1f}  "
-            f"{s['log_duration_s'] / r['wall_s']:11.1f}  {r['ru_maxrss_mb']:11.0f}"
+            f"  memory     {pss if pss is not None else float('nan'):8.0f} MB peak PSS of the run and its "
+            f"workers together; peak RSS {r['ru_maxrss_mb']:.0f} MB main process, "
+            f"{r['children_maxrss_mb']:.0f} MB the largest worker (shared pages counted in both)"
+        )
+    print("\nlength_s  keyframes  process_s  x_real_time  peak_pss_mb  main_rss_mb  worker_rss_mb")
+    for _seconds, s, r in rows:
+        pss = r["peak_pss_mb"] if r["peak_pss_mb"] is not None else float("nan")
+        print(
+            f"{s['log_duration_s']:8.1f}  {s['keyframes']:9d}  {r['process_s']:9.1f}  "
+            f"{s['log_duration_s'] / r['process_s']:11.1f}  {pss:11.0f}  {r['ru_maxrss_mb']:11.0f}  "
+            f"{r['children_maxrss_mb']:13.0f}"
         )
 
 

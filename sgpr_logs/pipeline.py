@@ -10,6 +10,7 @@ never with the points.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import platform
@@ -101,11 +102,16 @@ def _real_keyframer(cfg: DetectConfig) -> Callable[[int, np.ndarray, int], bool]
 
 def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
     from sgpr_logs.label_maps import LabelMap
-    from sgpr_logs.semantic_graph import GraphConfig, build_graph
+    from sgpr_logs.semantic_graph import GraphConfig
 
-    gcfg = GraphConfig()
-    label_map = LabelMap.resolve(cfg.label_map)
-    return lambda xyz, labels: build_graph(xyz, labels, gcfg, label_map=label_map)
+    # A partial of a module-level function, so that worker processes can be handed it.
+    return functools.partial(_build_graph_with, GraphConfig(), LabelMap.resolve(cfg.label_map))
+
+
+def _build_graph_with(gcfg, label_map, xyz: np.ndarray, labels: np.ndarray):
+    from sgpr_logs.semantic_graph import build_graph
+
+    return build_graph(xyz, labels, gcfg, label_map=label_map)
 
 
 def _real_load_model(cfg: DetectConfig):
@@ -300,9 +306,9 @@ def _collect_keyframes(
                 kfs.embeddings.append(np.asarray(model.embed_graphs(pending, **batch_kw), dtype=np.float32))
             pending.clear()
 
-    # Graphs are built on `workers` threads (numpy / scipy release the GIL) while this thread reads;
-    # results are taken in keyframe order, and at most `max_inflight` clouds wait at any time.
-    pool = ThreadPoolExecutor(cfg.workers, thread_name_prefix="graphs") if cfg.workers > 1 else None
+    # Graphs are built by `workers` processes while this one reads; results are taken in keyframe
+    # order, and at most `max_inflight` clouds wait at any time.
+    pool, submit = _graph_pool(graph_of, cfg.workers)
     max_inflight = 2 * cfg.workers
     inflight: deque = deque()
 
@@ -361,7 +367,7 @@ def _collect_keyframes(
             if pool is None:
                 inflight.append((record, _timed_graph(graph_of, scan.xyz, scan.labels)))
             else:
-                inflight.append((record, pool.submit(_timed_graph, graph_of, scan.xyz, scan.labels)))
+                inflight.append((record, submit(scan.xyz, scan.labels)))
             del ps, scan  # the cloud lives on only in the graph builder's queue
             collect(max_inflight)
         collect(0)
@@ -387,6 +393,56 @@ def _timed_graph(graph_of, xyz: np.ndarray, labels: np.ndarray) -> tuple[Any, fl
     t0 = time.perf_counter()
     graph = graph_of(xyz, labels)
     return graph, time.perf_counter() - t0
+
+
+_worker_graph_of: Callable | None = None  # the builder, in a graph worker process
+GRAPH_WORKER_NICENESS = 5
+
+
+def _init_graph_worker(graph_of: Callable) -> None:
+    import contextlib
+    import os
+
+    global _worker_graph_of
+    _worker_graph_of = graph_of
+    # The reader feeds the workers: when the cores are short it should be the one that runs.
+    with contextlib.suppress(AttributeError, OSError):
+        os.nice(GRAPH_WORKER_NICENESS)
+
+
+def _worker_graph(xyz: np.ndarray, labels: np.ndarray) -> tuple[Any, float]:
+    assert _worker_graph_of is not None
+    return _timed_graph(_worker_graph_of, xyz, labels)
+
+
+def _graph_pool(graph_of: Callable, workers: int):
+    """(pool, submit(xyz, labels) -> future) for building graphs beside the reading, or (None, None).
+
+    Processes, not threads: building a graph is many medium-sized numpy calls, and in threads
+    they wait for the GIL behind the reader (first 90 s of the bench drive, 2 cores: 2 threads
+    no faster than 1). The workers are forked at once, before the reader starts its threads, so
+    they copy a quiet process and never re-import the caller's script; where fork does not exist
+    they are spawned. A builder that cannot be sent to a process (a test's closure) gets threads.
+    """
+    if workers <= 1:
+        return None, None
+    from multiprocessing import get_all_start_methods, get_context
+    from multiprocessing.reduction import ForkingPickler
+
+    try:
+        ForkingPickler.dumps(graph_of)
+    except Exception:  # a local function: threads share it
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="graphs")
+        return pool, lambda xyz, labels: pool.submit(_timed_graph, graph_of, xyz, labels)
+    from concurrent.futures import ProcessPoolExecutor
+
+    method = "fork" if "fork" in get_all_start_methods() else "spawn"
+    procs = ProcessPoolExecutor(
+        workers, mp_context=get_context(method), initializer=_init_graph_worker, initargs=(graph_of,)
+    )
+    for job in [procs.submit(int, 0) for _ in range(workers)]:  # start them now
+        job.result()
+    return procs, lambda xyz, labels: procs.submit(_worker_graph, xyz, labels)
 
 
 def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
@@ -479,8 +535,6 @@ def _search(
 def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progress, every_row: bool = False):
     """Geometric check of the rows above the threshold (`every_row`: of all rows), one batch per
     query (see geometry_check.estimate_relative_poses); outputs in row order."""
-    from sgpr_logs.geometry_check import estimate_relative_poses
-
     n = len(rows.query)
     ok = np.zeros(n, dtype=bool)
     pose = np.full((n, 7), np.nan)
@@ -495,20 +549,8 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
     todo = todo[np.argsort(rows.query[todo], kind="stable")]
     groups = np.split(todo, np.flatnonzero(np.diff(rows.query[todo])) + 1) if len(todo) else []
     T = np.full((n, 4, 4), np.nan)
-    for group in groups:
-        q = int(rows.query[group[0]])
-        ms = [int(m) for m in rows.match[group]]
-        checked = estimate_relative_poses(
-            kfs.graphs[q],
-            [kfs.graphs[m] for m in ms],
-            [(cfg.seed, q, m) for m in ms],
-            mode=cfg.geometry_mode,
-            inlier_m=cfg.geometry_inlier_m,
-            iterations=cfg.geometry_iterations,
-            min_inliers=cfg.geometry_min_inliers,
-            min_inlier_ratio=cfg.geometry_min_inlier_ratio,
-            max_offset_m=cfg.geometry_max_offset_m,
-        )
+    shortlists = [(int(rows.query[g[0]]), [int(m) for m in rows.match[g]]) for g in groups]
+    for group, checked in zip(groups, _verify_shortlists(shortlists, kfs.graphs, cfg), strict=True):
         for i, r in zip(group, checked, strict=True):
             ok[i], inliers[i], T[i], residual[i] = r.ok, r.inliers, r.T_query_match, r.residual
         progress.advance("geometry", len(group))
@@ -520,6 +562,58 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
         pose[posed] = np.c_[T[posed, :3, 3], quat]
     progress.finish("geometry")
     return ok, pose, inliers, residual
+
+
+def _verify_one(q: int, ms: list[int], graphs: list, cfg: DetectConfig) -> list:
+    from sgpr_logs.geometry_check import estimate_relative_poses
+
+    return estimate_relative_poses(
+        graphs[q],
+        [graphs[m] for m in ms],
+        [(cfg.seed, q, m) for m in ms],
+        mode=cfg.geometry_mode,
+        inlier_m=cfg.geometry_inlier_m,
+        iterations=cfg.geometry_iterations,
+        min_inliers=cfg.geometry_min_inliers,
+        min_inlier_ratio=cfg.geometry_min_inlier_ratio,
+        max_offset_m=cfg.geometry_max_offset_m,
+    )
+
+
+_FORKED_GRAPHS: tuple[list, DetectConfig] | None = None  # what forked geometry workers inherit
+GEOMETRY_TASK = 64  # queries per task handed to a geometry worker
+GEOMETRY_MIN_PARALLEL = 256  # fewer queries are checked here: forking would cost more than it saves
+
+
+def _verify_in_worker(shortlists: list[tuple[int, list[int]]]) -> list[list]:
+    assert _FORKED_GRAPHS is not None
+    graphs, cfg = _FORKED_GRAPHS
+    return [_verify_one(q, ms, graphs, cfg) for q, ms in shortlists]
+
+
+def _verify_shortlists(
+    shortlists: list[tuple[int, list[int]]], graphs: list, cfg: DetectConfig
+) -> Iterator[list]:
+    """Each (query, matches) checked, results in order; on `cfg.workers` forked processes when
+    there are many (they inherit the graphs, so a task is just indices). Every pair is seeded by
+    (seed, query, match), so where a shortlist runs does not change its results."""
+    from multiprocessing import get_all_start_methods, get_context
+
+    if cfg.workers <= 1 or len(shortlists) < GEOMETRY_MIN_PARALLEL or "fork" not in get_all_start_methods():
+        for q, ms in shortlists:
+            yield _verify_one(q, ms, graphs, cfg)
+        return
+    from concurrent.futures import ProcessPoolExecutor
+
+    global _FORKED_GRAPHS
+    _FORKED_GRAPHS = (graphs, cfg)
+    try:
+        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("fork")) as pool:
+            tasks = [shortlists[i : i + GEOMETRY_TASK] for i in range(0, len(shortlists), GEOMETRY_TASK)]
+            for job in [pool.submit(_verify_in_worker, t) for t in tasks]:
+                yield from job.result()
+    finally:
+        _FORKED_GRAPHS = None
 
 
 def _candidate_frame(

@@ -219,6 +219,22 @@ def test_runs_are_byte_identical(log_path: Path, tmp_path: Path) -> None:
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
+def test_geometry_in_worker_processes_gives_the_same_outputs(
+    log_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sgpr_logs.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "GEOMETRY_MIN_PARALLEL", 1)  # fork even for this small log
+    monkeypatch.setattr(pipeline, "GEOMETRY_TASK", 7)  # several tasks, results put back in order
+    a, b = tmp_path / "a", tmp_path / "b"
+    one = run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, workers=1)
+    two = run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
+    assert one.summary["accepted"] > 0
+    for name in ("loop_candidates.csv", "keyframes.csv", "posegraph.g2o", "evaluation/summary.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert pipeline._FORKED_GRAPHS is None  # nothing left behind for a later fork
+
+
 def test_all_queries_gives_each_query_its_best_match(log_path: Path) -> None:
     plain = detect(log_path, stages=fake_stages(), threshold=0.99, top_k=1, write=False)
     every = detect(log_path, stages=fake_stages(), threshold=0.99, top_k=1, all_queries=True, write=False)
