@@ -5,7 +5,8 @@ and peak memory for two drive lengths (each in its own process, so ru_maxrss is 
     python benchmarks/bench_detect.py --minutes 20 --lengths 600,1200
 
 The drive is simulated once and cached in scratch/ (the shorter length is its first part, copied
-record by record), so reruns only time the detection.
+record by record), so reruns only time the detection. Each run is preceded by one plain read of
+the log, whose time is printed: the detection then reads it from the page cache.
 """
 
 from __future__ import annotations
@@ -125,6 +126,17 @@ def _tree_pss_mb(pid: int) -> float | None:
     return total_kb / 1024.0
 
 
+def read_seconds(path: Path) -> float:
+    """Seconds to read the file's bytes once (this also leaves it in the page cache, so the
+    detection that follows reads it from memory as on a machine with room for it)."""
+    t0 = time.perf_counter()
+    with open(path, "rb", buffering=0) as f:
+        buf = bytearray(16 << 20)
+        while f.readinto(buf):
+            pass
+    return time.perf_counter() - t0
+
+
 def run_child(log: Path, out: Path, opts: dict) -> dict:
     """One detect run in a fresh process; `process_s` is its whole life, imports included, and
     `peak_pss_mb` the largest memory of it and its workers together, sampled every 0.2 s."""
@@ -193,6 +205,7 @@ def main() -> None:
         log = full if seconds >= span else SCRATCH / f"{full.stem}_first{seconds:.0f}s.mcap"
         if not log.is_file():
             truncate(full, log, seconds)
+        raw = read_seconds(log)
         r = run_child(log, SCRATCH / f"out_{log.stem}", opts)
         s = r["summary"]
         rows.append((seconds, s, r))
@@ -201,6 +214,7 @@ def main() -> None:
             f"{s['accepted']} accepted"
             + (f", F1-max {s['f1_max']:.3f}" if s.get("f1_max") is not None else "")
         )
+        print(f"  raw read   {raw:8.2f} s ({log.stat().st_size / raw / 1e9:.1f} GB/s, just before the run)")
         for stage, sec in s["seconds"].items():
             print(f"  {stage:<10} {sec:8.2f} s")
         dur = s["log_duration_s"]

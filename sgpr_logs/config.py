@@ -43,7 +43,7 @@ class DetectConfig:
     weights: str | None = None
     score_order: str | None = None  # None: the model's own pair order (see the model section)
     block_size: int = 512
-    workers: int = 2  # threads building graphs while the log is read (1: all in one thread)
+    workers: int = 2  # processes building graphs while the log is read, then checking (1: one process)
     # Geometric verification of candidates (relative pose from the two graphs).
     geometry_check: bool = True
     geometry_mode: str = "2d"

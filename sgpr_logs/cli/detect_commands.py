@@ -211,6 +211,20 @@ def detect(
             rich_help_panel=_DETECT,
         ),
     ] = None,
+    verify_top_k: Annotated[
+        Optional[int],  # noqa: UP045
+        typer.Option(
+            "--verify-top-k",
+            help="SG-PR matches per query checked geometrically and re-ranked (default 20; 0: only top-k).",
+            rich_help_panel=_DETECT,
+        ),
+    ] = None,
+    workers: Annotated[
+        Optional[int],  # noqa: UP045
+        typer.Option(
+            "--workers", help="Processes for graphs and the geometric check (default 2; 1: one).", min=1
+        ),
+    ] = None,
     with_input: Annotated[
         bool,
         typer.Option("--with-input", help="Also write a copy of the input MCAP with the result channels."),
@@ -260,6 +274,8 @@ def detect(
         "weights": None if weights is None else str(weights.expanduser().resolve()),
         "score_order": score_order,
         "geometry_check": geometry_check,
+        "verify_top_k": verify_top_k,
+        "workers": workers,
     }
     overrides: dict[str, Any] = {k: v for k, v in options.items() if v is not None}
     if all_queries:
