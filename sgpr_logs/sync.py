@@ -519,7 +519,10 @@ def pose_sources(log_) -> tuple[_PoseSource, _PoseSource | None]:
     return pose, inputs.gt_source(final=True)
 
 
-PENDING_CLOUDS = 50  # clouds held, undecoded, while their pose samples are still to come
+# Clouds held, undecoded, while their pose samples are still to come: at most this many, spanning
+# at most this long (each holds its message, a few MB, alive).
+PENDING_CLOUDS = 50
+PENDING_SECONDS = 2.0
 
 
 @dataclass
@@ -613,11 +616,12 @@ class _Placer:
                     worst = max(worst, gap)
         if differ or late:
             log.warning(
-                "%s: the pose samples run more than %d clouds behind the clouds: %d scans were placed "
-                "before all their pose samples arrived (off by up to %.3g) and %d skipped whose pose "
-                "came later",
+                "%s: the pose samples run more than %d clouds or %.1f s behind the clouds: %d scans "
+                "were placed before all their pose samples arrived (off by up to %.3g) and %d skipped "
+                "whose pose came later",
                 self.log_.path,
                 PENDING_CLOUDS,
+                PENDING_SECONDS,
                 differ,
                 worst,
                 late,
@@ -637,8 +641,9 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
     skips decoding the others).
 
     The log is read once: clouds wait, undecoded, until the pose streams have samples past their
-    stamp (at most PENDING_CLOUDS of them). A log whose clouds must be paired with a label topic
-    is read twice instead (poses first), as is any reader without the interleaved stream.
+    stamp (at most PENDING_CLOUDS of them, over at most PENDING_SECONDS). A log whose clouds must
+    be paired with a label topic is read twice instead (poses first), as is any reader without
+    the interleaved stream.
     """
     inputs = _PoseInputs(log_)
     placer = _Placer(log_, inputs, keep)
@@ -654,13 +659,16 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
         placer.finish(check=False)
         return
     pending: deque = deque()
+    span_ns = round(PENDING_SECONDS * 1e9)
     for item in stream(inputs.topics):
         if isinstance(item, PoseSample):
             inputs.add(item)
         else:
             pending.append(item)
         while pending and (
-            len(pending) > PENDING_CLOUDS or inputs.covers(pending[0].stamp_ns, pending[0].frame_id)
+            len(pending) > PENDING_CLOUDS
+            or pending[-1].stamp_ns - pending[0].stamp_ns > span_ns
+            or inputs.covers(pending[0].stamp_ns, pending[0].frame_id)
         ):
             head = pending.popleft()
             yield from placer.place(head, lambda head=head: log_.scan_of(head))

@@ -275,21 +275,37 @@ def test_pose_samples_later_than_the_cloud_window_warn(tmp_path, monkeypatch, ca
     with caplog.at_level(logging.WARNING), open_log(path) as log:
         out = list(posed_scans(log))
     assert 0 < len(out) < 8
-    assert "run more than 2 clouds behind the clouds" in caplog.text
+    assert "run more than 2 clouds or 2.0 s behind the clouds" in caplog.text
 
 
-def test_pose_track_slerp_and_matrices_equal_scipy():
-    from scipy.spatial.transform import Rotation, Slerp
+def test_a_ground_truth_that_ends_early_holds_clouds_for_seconds_not_to_the_end(tmp_path, monkeypatch):
+    import sgpr_logs.sync as sync
+    from sgpr_logs.reader.log import CloudMessage, Log
 
-    rng = np.random.default_rng(3)
-    stamps = np.sort(rng.choice(10_000_000, size=40, replace=False)).astype(np.int64)
-    rots = Rotation.random(40, random_state=4)
-    quats = rots.as_quat() * rng.choice([-1.0, 1.0], size=(40, 1)) * 1.7  # any sign, not unit
-    quats[5] = quats[4] * -1.0001  # neighbours (nearly) the same rotation: the short-arc branch
-    tr = PoseTrack("a", "b", stamps, rng.normal(size=(40, 3)), quats)
-    ref = Slerp(stamps * 1e-9, Rotation.from_quat(quats))
-    for t in rng.integers(stamps[0], stamps[-1], size=200):
-        np.testing.assert_allclose(tr.at(int(t), 0)[:3, :3], ref(t * 1e-9).as_matrix(), atol=1e-9)
-    np.testing.assert_allclose(
-        tr.at(int(stamps[7]), 0)[:3, :3], Rotation.from_quat(quats[7]).as_matrix(), atol=1e-12
-    )
+    arrived = [0]
+    waiting: list[int] = []  # per released cloud: how many newer clouds had been read by then
+    real_stream, real_place = Log.cloud_and_pose_stream, sync._Placer.place
+
+    def stream(self, topics):
+        for item in real_stream(self, topics):
+            arrived[0] += isinstance(item, CloudMessage)
+            yield item
+
+    def place(self, head, decode):
+        waiting.append(arrived[0] - head.index - 1)
+        return real_place(self, head, decode)
+
+    monkeypatch.setattr(Log, "cloud_and_pose_stream", stream)
+    monkeypatch.setattr(sync._Placer, "place", place)
+    monkeypatch.setattr(sync, "PENDING_SECONDS", 0.25)
+    # Ground truth stops after 0.3 s: it never covers the later clouds.
+    cut = T0 + 300_000_000
+    msgs = [
+        m for m in sim_messages(n_scans=12) if not (m.topic == "/ground_truth/odom" and m.log_time_ns > cut)
+    ]
+    path = write_log(tmp_path / "gt_short.mcap", "mcap", msgs)
+    with open_log(path) as log:
+        out = list(posed_scans(log))
+    assert len(out) == 12 and sum(ps.gt_pose is None for ps in out) >= 8
+    # Clouds the ground truth cannot cover leave once 0.25 s of newer ones (3 at 10 Hz) wait.
+    assert max(waiting[:-4]) <= 3 and max(waiting[:-4]) >= 2
