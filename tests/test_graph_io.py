@@ -172,7 +172,7 @@ def test_sgpr_logs_graphs_command(tmp_path: Path):
         assert g.num_nodes == int(nodes) == 4  # three poles, one wall
         assert sorted(g.classes.tolist()) == [5, 10, 10, 10]
         assert g.stamp_ns == int(stamp) and g.ground_height == pytest.approx(-1.8, abs=0.01)
-    assert f"{len(rows)} graphs" in res.output
+    assert f"{len(rows)} graphs from 10 scans" in res.output  # every scan placed, half decoded
     # the same log gives the same bytes
     res2 = CliRunner().invoke(
         app, ["graphs", str(log), "-o", str(tmp_path / "again"), "--format", "sgpr", "-q"]

@@ -101,15 +101,21 @@ def graphs(
     folder = output if output is not None else log.parent / f"{log.stem}.sgpr" / "graphs"
 
     opened = open_log(log, opts)
+    placed = 0
+
+    def keep(stamp_ns: int, pose, index: int) -> bool:
+        """Keyframing before decoding: the other clouds are never decoded."""
+        nonlocal placed
+        placed += 1
+        return keyframer.accept(stamp_ns, pose, index) is not None
+
     result = write_keyframe_graphs(
-        posed_scans(opened),
+        posed_scans(opened, keep),
         folder,
-        lambda ps: keyframer.accept(ps.scan.stamp_ns, ps.pose, ps.scan.index),
+        lambda ps: True,  # keyframes already
         lambda xyz, lab: build_graph(xyz, lab, config, labels),
         fmt=graph_format,  # type: ignore[arg-type]
         source=log,
     )
     if not quiet:
-        typer.echo(
-            f"{result.keyframes} graphs from {result.scans} scans in {result.folder} ({result.index.name})"
-        )
+        typer.echo(f"{result.keyframes} graphs from {placed} scans in {result.folder} ({result.index.name})")

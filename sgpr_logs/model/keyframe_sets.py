@@ -126,13 +126,13 @@ def keyframe_set_from_log(
     keyframer = Keyframer(KeyframeConfig(distance_m=keyframe_distance_m))
     stamps, positions, graphs = [], [], []
     try:
-        for ps in posed_scans(the_log):
+        # Keyframing before decoding: the clouds between keyframes are never decoded.
+        keep = lambda stamp_ns, pose, index: keyframer.accept(stamp_ns, pose, index) is not None  # noqa: E731
+        for ps in posed_scans(the_log, keep):
             if ps.gt_pose is None:
                 raise PoseError(
                     "training needs ground-truth poses", path=path, option="--gt-topic or --gt-file"
                 )
-            if keyframer.accept(ps.scan.stamp_ns, ps.pose) is None:
-                continue
             graphs.append(build_graph(ps.scan.xyz, ps.scan.labels))
             stamps.append(int(ps.scan.stamp_ns))
             positions.append(np.asarray(ps.gt_pose, dtype=np.float64)[:3, 3])
