@@ -1,11 +1,15 @@
 """`sensor_msgs/PointCloud2` decoded from its declared field layout with numpy views.
 
 One structured dtype (names, offsets, itemsize = point_step, byte order from is_bigendian)
-covers every datatype, padding and unaligned packing; no per-point Python work.
+covers every datatype, padding and unaligned packing; no per-point Python work. The common layout
+(little-endian float32 x, y, z, an integer label) goes through one compiled pass instead
+(`pointcloud2_kernel`, numba) when numba is installed: the same outputs at a fraction of the cost.
 """
 
 from __future__ import annotations
 
+import logging
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +30,8 @@ DATATYPE_NAMES: dict[int, str] = {
 }
 DEFAULT_LABEL_FIELD = "label"
 BLOCK = 4096  # points per block: 128 KB of 32-byte points, within L2
+_UNSET = object()
+_KERNEL: object = _UNSET  # the pointcloud2_kernel module, None without numba; imported on first use
 
 
 @dataclass(frozen=True)
@@ -231,6 +237,58 @@ def _finite_rows(
     return rows, out_labels
 
 
+def _kernel_module():
+    """`pointcloud2_kernel`, or None where numba is missing; imported here, not with the reader,
+    so that commands which never decode a cloud (`sgpr-logs --help`) do not pay numba's import."""
+    global _KERNEL
+    if _KERNEL is _UNSET:
+        try:
+            from sgpr_logs.reader import pointcloud2_kernel
+        except ImportError as e:
+            logging.getLogger(__name__).info("numba unavailable (%s): PointCloud2 decoded with numpy", e)
+            pointcloud2_kernel = None
+        _KERNEL = pointcloud2_kernel
+    return _KERNEL
+
+
+def _compiled_rows(
+    msg, by_name: dict[str, CloudField], buf: np.ndarray, n: int, label_name: str | None, labels
+) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """The finite rows from the compiled kernel, or None for any layout it does not take (the
+    numpy path then decodes, and raises for a bad layout): it needs little-endian float32 x, y, z
+    and a 1, 2 or 4-byte integer label field or integer label-topic labels, all inside point_step."""
+    if n == 0 or msg.is_bigendian or sys.byteorder != "little":
+        return None
+    step = int(msg.point_step)
+    offsets = []
+    for c in "xyz":
+        f = by_name[c]
+        if f.datatype != 7 or f.count > 1 or f.offset < 0 or f.offset + 4 > step:
+            return None
+        offsets.append(f.offset)
+    if buf.dtype != np.uint8 or buf.ndim != 1 or not buf.flags.c_contiguous or buf.size < n * step:
+        return None
+    kernel = _kernel_module()
+    if kernel is None:
+        return None
+    label_offset, external = 0, None
+    if label_name is not None:
+        f = by_name[label_name]
+        mode = kernel.LABEL_MODES.get(f.datatype)
+        code = DATATYPES.get(f.datatype)
+        if mode is None or code is None or f.offset < 0 or f.offset + np.dtype(code).itemsize > step:
+            return None
+        label_offset = f.offset
+    elif labels is not None:
+        if not isinstance(labels, np.ndarray) or labels.ndim != 1 or labels.dtype.kind not in "iu":
+            return None
+        mode = kernel.EXTERNAL
+        external = np.ascontiguousarray(labels.astype(np.uint32, copy=False))
+    else:
+        mode = kernel.NO_LABEL
+    return kernel.decode_points(buf, n, step, tuple(offsets), label_offset, mode, external)
+
+
 def decode_pointcloud2(
     msg,
     label_field: str | None = DEFAULT_LABEL_FIELD,
@@ -255,8 +313,12 @@ def decode_pointcloud2(
     lab_src = _label_source(msg, by_name, buf, n, label_field) if use_label else labels
     if lab_src is not None and lab_src.shape[0] != n:
         raise LabelError(f"{lab_src.shape[0]} labels for a cloud of {n} points")
-    src, raw_f4 = _xyz_source(msg, by_name, buf, n)
-    xyz, out_labels = _finite_rows(src, raw_f4, lab_src)
+    compiled = _compiled_rows(msg, by_name, buf, n, label_field if use_label else None, labels)
+    if compiled is not None:
+        xyz, out_labels = compiled
+    else:
+        src, raw_f4 = _xyz_source(msg, by_name, buf, n)
+        xyz, out_labels = _finite_rows(src, raw_f4, lab_src)
     kept = xyz.shape[0]
     origin = getattr(msg, "origin", None)  # foxglove.PointCloud: points relative to a pose in the frame
     if origin is not None and kept:
