@@ -287,3 +287,95 @@ def test_two_streams_of_one_zstd_log_read_together(tmp_path):
         assert sa.stamp_ns == sb.stamp_ns
         np.testing.assert_array_equal(sa.xyz, sb.xyz)
         np.testing.assert_array_equal(sa.labels, sb.labels)
+
+
+def _write_bag(path, compression: str, chunk_threshold: int):
+    """A ROS 1 bag: clouds of two publishers on one topic plus odometry, equal stamps across
+    connections and messages written out of time order, chunks of a few messages."""
+    from reader_log_fixtures import TS1, to_ros1
+    from rosbags.rosbag1 import Writer
+
+    msgs = sim_messages(n_scans=8, points=1500)
+    w = Writer(path)
+    if compression != "none":
+        w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
+    w.chunk_threshold = chunk_threshold
+    with w:
+        cloud_a = w.add_connection("/lidar/points", PC2, typestore=TS1, callerid="/a")
+        cloud_b = w.add_connection("/lidar/points", PC2, typestore=TS1, callerid="/b")
+        others = {}
+        for i, m in enumerate(msgs):
+            data = TS1.serialize_ros1(to_ros1(m.msg), m.msgtype)
+            if m.topic == "/lidar/points":
+                w.write(cloud_a if i % 2 else cloud_b, m.log_time_ns, data)
+                w.write(cloud_b if i % 2 else cloud_a, m.log_time_ns, data)  # the same stamp twice
+            else:
+                if m.topic not in others:
+                    others[m.topic] = w.add_connection(m.topic, m.msgtype, typestore=TS1)
+                w.write(others[m.topic], m.log_time_ns - (7 if i % 3 else 0), data)
+    return path
+
+
+def _raw_messages(path, topics, zero_copy: bool, monkeypatch):
+    from sgpr_logs.reader import ros1_linear
+    from sgpr_logs.reader.rosbags_container import RosbagsContainer
+
+    with monkeypatch.context() as m:
+        if not zero_copy:
+            m.setattr(ros1_linear, "supports_indexed_messages", lambda reader: False)
+        c = RosbagsContainer(path, kind="ros1 bag")
+        try:
+            out = [(r.topic, r.msgtype, r.log_time_ns, bytes(r.data)) for r in c.messages(topics)]
+            first = next(iter(c.messages(topics)), None)
+            kind = type(first.data) if first is not None else None
+        finally:
+            c.close()
+    return out, kind
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2"])
+@pytest.mark.parametrize("map_min", [0, 1 << 40])  # every chunk mapped / every chunk read
+def test_ros1_messages_without_copies_are_rosbags_messages(tmp_path, monkeypatch, compression, map_min):
+    from sgpr_logs.reader import ros1_linear
+
+    monkeypatch.setattr(ros1_linear, "MAP_MIN", map_min)
+    path = _write_bag(tmp_path / "b.bag", compression, chunk_threshold=64 * 1024)
+    for topics in (["/lidar/points"], ["/lidar/points", "/odom", "/tf", "/tf_static"], ["/odom"]):
+        fast, kind = _raw_messages(path, topics, True, monkeypatch)
+        slow, slow_kind = _raw_messages(path, topics, False, monkeypatch)
+        assert kind is memoryview and slow_kind is bytes  # the fast path really ran
+        assert len(fast) > 8 and fast == slow
+    scans = {}
+    for zero_copy in (True, False):
+        with monkeypatch.context() as m:
+            if not zero_copy:
+                m.setattr(ros1_linear, "supports_indexed_messages", lambda reader: False)
+            with open_log(path) as log:
+                scans[zero_copy] = list(log.scans())
+    assert len(scans[True]) == len(scans[False]) == 16
+    for a, b in zip(scans[True], scans[False], strict=True):
+        assert (a.stamp_ns, a.topic, a.index) == (b.stamp_ns, b.topic, b.index)
+        np.testing.assert_array_equal(a.xyz, b.xyz)
+        np.testing.assert_array_equal(a.labels, b.labels)
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2"])
+def test_damaged_chunk_of_an_indexed_ros1_bag(tmp_path, monkeypatch, caplog, compression):
+    """A chunk broken in the middle of the file (index intact): the messages before it, a warning,
+    the same with and without copies."""
+    from rosbags.highlevel import AnyReader
+
+    path = _write_bag(tmp_path / "b.bag", compression, chunk_threshold=64 * 1024)
+    topics = ["/lidar/points", "/odom", "/tf", "/tf_static"]
+    whole, _ = _raw_messages(path, topics, True, monkeypatch)
+    with AnyReader([path]) as r:
+        chunks = sorted(r.readers[0].chunks.values(), key=lambda c: c.datapos)
+    chunk = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    data[chunk.datapos : chunk.datapos + 64] = b"\xff" * 64  # a record header (or bz2 stream) broken
+    path.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING):
+        fast, _ = _raw_messages(path, topics, True, monkeypatch)
+        slow, _ = _raw_messages(path, topics, False, monkeypatch)
+    assert 0 < len(fast) < len(whole) and fast == slow and fast == whole[: len(fast)]
+    assert "damaged bag" in caplog.text

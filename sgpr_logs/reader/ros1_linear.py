@@ -1,15 +1,22 @@
-"""ROS 1 bags read front to back without their index: what a recorder that crashed leaves.
+"""ROS 1 bag records parsed from memory: bags without an index, and indexed bags without copies.
 
 rosbags needs the index at the end of the file; a bag cut short has none. Its records
 (connections, chunks of messages) still parse one after another, so this reader yields every
 message before the damage and warns once where it stopped, as `rosbag reindex` would recover.
+
+For an indexed bag, `indexed_messages` follows rosbags' index in rosbags' order but maps
+uncompressed chunks and yields each message as a view of the map: rosbags copies every chunk and
+then every message out of it, which costs more than decoding a LiDAR cloud.
 """
 
 from __future__ import annotations
 
 import bz2
 import contextlib
+import heapq
+import io
 import logging
+import mmap
 import struct
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -22,6 +29,12 @@ log = logging.getLogger(__name__)
 
 OP_MSG_DATA, OP_BAG_HEADER, OP_CHUNK, OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
 _U32 = struct.Struct("<I")
+
+
+MAP_MIN = 1 << 20  # chunks at least this large are mapped rather than read
+# Map and fault the pages in at once (in the read-ahead thread), so the decoder never page-faults.
+_MAP_FLAGS = getattr(mmap, "MAP_SHARED", 0) | getattr(mmap, "MAP_POPULATE", 0)
+_CAN_MAP = hasattr(mmap, "MAP_SHARED") and hasattr(mmap, "PROT_READ")
 
 
 class BagDamageError(Exception):
@@ -103,6 +116,73 @@ def _decompress(header: dict[str, memoryview], data: memoryview) -> memoryview:
 
         return memoryview(lz4.frame.decompress(bytes(data)))
     raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+def _chunk_bytes(fh: BinaryIO, start: int, size: int) -> memoryview:
+    """Bytes [start, start + size) of the file: a read-only map when large (the map lives as long
+    as a view of it does), else read; ValueError when the file ends before them."""
+    if size >= MAP_MIN and _CAN_MAP:
+        base = start - start % mmap.ALLOCATIONGRANULARITY
+        try:
+            m = mmap.mmap(
+                fh.fileno(), start + size - base, flags=_MAP_FLAGS, prot=mmap.PROT_READ, offset=base
+            )
+        except (OSError, ValueError, io.UnsupportedOperation):
+            pass  # past the end of the file (read below says so), or a file that cannot be mapped
+        else:
+            return memoryview(m)[start - base :]
+    fh.seek(start)
+    data = fh.read(size)
+    if len(data) < size:
+        raise ValueError(f"the file ends inside the chunk at byte {start}")
+    return memoryview(data)
+
+
+def supports_indexed_messages(reader) -> bool:
+    """Whether a rosbags ROS 1 reader exposes the index `indexed_messages` follows."""
+    try:
+        from rosbags.rosbag1.reader import decompressors
+    except ImportError:
+        return False
+    return "none" in decompressors and all(hasattr(reader, a) for a in ("indexes", "chunks", "connections"))
+
+
+def indexed_messages(fh: BinaryIO, reader, connections: list) -> Iterator[tuple[object, int, memoryview]]:
+    """(connection, log time ns, data) of the connections' messages in the order rosbags'
+    `Reader.messages` gives them (by time; ties by connection order, then index order), each
+    data a view of its chunk: uncompressed chunks mapped, compressed ones decompressed once.
+    Raises where rosbags would on a damaged chunk (ValueError, struct.error, KeyError, or the
+    decompressor's error)."""
+    from rosbags.rosbag1.reader import decompressors
+
+    identity = decompressors["none"]
+    connmap = {c.id: c for c in reader.connections}
+    current, buf = None, memoryview(b"")
+    for entry in heapq.merge(*[reader.indexes[c.id] for c in connections]):
+        if entry.chunk_pos != current:
+            chunk = reader.chunks[entry.chunk_pos]
+            if chunk.decompressor is identity:
+                buf = _chunk_bytes(fh, chunk.datapos, chunk.datasize)
+            else:
+                buf = memoryview(chunk.decompressor(bytes(_chunk_bytes(fh, chunk.datapos, chunk.datasize))))
+            current = entry.chunk_pos
+        pos = entry.offset
+        while True:  # connection records may sit between the index's offset and the message
+            (hlen,) = _U32.unpack_from(buf, pos)
+            if pos + 8 + hlen > len(buf):
+                raise ValueError(f"a record header runs past its chunk at byte {chunk.datapos}")
+            header = _fields(buf[pos + 4 : pos + 4 + hlen])
+            (dlen,) = _U32.unpack_from(buf, pos + 4 + hlen)
+            start = pos + 8 + hlen
+            if start + dlen > len(buf):
+                raise ValueError(f"a record's data runs past its chunk at byte {chunk.datapos}")
+            op = header["op"][0]
+            if op != OP_CONNECTION:
+                break
+            pos = start + dlen
+        if op != OP_MSG_DATA:
+            raise ValueError(f"the index points at no message in the chunk at byte {chunk.datapos}")
+        yield connmap[_U32.unpack(header["conn"])[0]], entry.time, buf[start : start + dlen]
 
 
 class Ros1LinearContainer:

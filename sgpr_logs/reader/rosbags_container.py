@@ -6,6 +6,7 @@ ROS 2 Humble type store.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -70,7 +71,19 @@ class RosbagsContainer:
         yield from read_ahead(lambda: self._messages(conns), depth=16)
 
     def _messages(self, conns: list) -> Iterator[RawMessage]:
-        it = self._reader.messages(connections=conns)
+        from sgpr_logs.reader.ros1_linear import indexed_messages, supports_indexed_messages
+
+        with contextlib.ExitStack() as stack:
+            readers = self._reader.readers
+            if not self._reader.is2 and len(readers) == 1 and supports_indexed_messages(readers[0]):
+                # The same messages in the same order as rosbags' reader, without its copies.
+                fh = stack.enter_context(self.path.open("rb"))
+                it = indexed_messages(fh, readers[0], conns)
+            else:
+                it = self._reader.messages(connections=conns)
+            yield from self._guarded(it)
+
+    def _guarded(self, it: Iterator) -> Iterator[RawMessage]:
         while True:
             try:
                 conn, stamp, data = next(it)
