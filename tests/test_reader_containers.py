@@ -379,3 +379,22 @@ def test_damaged_chunk_of_an_indexed_ros1_bag(tmp_path, monkeypatch, caplog, com
         slow, _ = _raw_messages(path, topics, False, monkeypatch)
     assert 0 < len(fast) < len(whole) and fast == slow and fast == whole[: len(fast)]
     assert "damaged bag" in caplog.text
+
+
+def test_bags_with_the_same_definitions_share_one_type_store(tmp_path):
+    """rosbags' generated deserializers are kept across opens of bags whose definitions match."""
+    from sgpr_logs.reader.rosbags_container import RosbagsContainer
+
+    msgs = sim_messages(n_scans=2, points=100)
+    one = write_log(tmp_path / "one.bag", "ros1", msgs)
+    two = write_log(tmp_path / "two.bag", "ros1", msgs)
+    clouds_only = write_log(tmp_path / "three.bag", "ros1", [m for m in msgs if m.topic == "/lidar/points"])
+    stores = []
+    for path in (one, two, clouds_only):
+        c = RosbagsContainer(path, kind="ros1 bag")
+        stores.append(c._store)
+        first = next(iter(c.messages(["/lidar/points"])))
+        cloud = c.decode(first)
+        np.testing.assert_array_equal(np.asarray(cloud.data), np.asarray(_clouds(msgs)[0].data))
+        c.close()
+    assert stores[0] is stores[1] and stores[2] is not stores[0]

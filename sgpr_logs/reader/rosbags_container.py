@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
+from collections import OrderedDict
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -15,6 +17,27 @@ from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import RawMessage, TopicInfo
 
 log = logging.getLogger(__name__)
+
+
+# Type stores by the definitions they hold: rosbags generates a deserializer per type and store on
+# first use (~10 ms for a PointCloud2 bag), so logs opened again in one process share them.
+_STORES: OrderedDict[tuple[bool, str], object] = OrderedDict()
+_STORES_MAX = 16
+_STORES_LOCK = threading.Lock()
+
+
+def _shared_store(is2: bool, store):
+    """The store holding exactly the definitions of `store` that an earlier bag opened, else `store`."""
+    key = (is2, repr(sorted(store.fielddefs.items())))
+    with _STORES_LOCK:
+        shared = _STORES.get(key)
+        if shared is None:
+            _STORES[key] = shared = store
+            if len(_STORES) > _STORES_MAX:
+                _STORES.popitem(last=False)
+        else:
+            _STORES.move_to_end(key)
+        return shared
 
 
 class RosbagsContainer:
@@ -34,6 +57,7 @@ class RosbagsContainer:
         except Exception as exc:  # sqlite3 and struct errors of a damaged file
             raise LogReadError(f"cannot open the bag ({type(exc).__name__}: {exc})", path=path) from None
         self._encoding = "cdr" if self._reader.is2 else "ros1"
+        self._store = _shared_store(self._reader.is2, self._reader.typestore)
         self._warned = False
 
     def topics(self) -> dict[str, TopicInfo]:
@@ -102,13 +126,16 @@ class RosbagsContainer:
             yield RawMessage(conn.topic, conn.msgtype, int(stamp), data, self._encoding)
 
     def decode(self, raw: RawMessage) -> object:
-        from rosbags.highlevel import AnyReaderError
+        from rosbags.serde import SerdeError
 
-        if raw.msgtype not in self._reader.typestore.fielddefs:
+        store = self._store
+        if raw.msgtype not in store.fielddefs:
             raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
         try:
-            return self._reader.deserialize(raw.data, raw.msgtype)
-        except (AnyReaderError, ValueError, IndexError) as exc:
+            if self._encoding == "cdr":
+                return store.deserialize_cdr(raw.data, raw.msgtype)
+            return store.deserialize_ros1(raw.data, raw.msgtype)
+        except (SerdeError, ValueError, IndexError) as exc:
             raise MessageDecodeError(
                 f"cannot decode {raw.msgtype}: {exc}", path=self.path, topic=raw.topic
             ) from None
