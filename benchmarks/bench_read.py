@@ -4,12 +4,13 @@ Makes a 64-beam log itself (1875 columns = 120,000 points a scan, point_step 32 
 intensity, time, label, ring and padding; about 3 % no-return NaN rows) in a temporary folder as
 MCAP uncompressed, MCAP zstd (4 MB chunks) and a ROS 1 bag, then for each prints:
   raw      seconds to read the file's bytes (8 MB reads, page cache warm); the reader itself
-           memory-maps MCAP chunks, so it never makes this copy
+           memory-maps MCAP chunks and uncompressed ROS 1 bag chunks, so it never makes this copy
   +decomp  MCAP zstd: seconds to read every record and decompress every chunk with the same
            zstandard library the reader uses (one thread, nothing parsed); others: = raw
   decode   seconds (wall) for `open_log(path).scans()` to yield every Scan (finite xyz float32 +
-           uint32 labels), including opening the log; MCAP chunks are read and decompressed by a
-           read-ahead thread while the caller decodes, so on a free second core decode can overlap
+           uint32 labels; numba's one-pass kernel where numba is installed), including opening
+           the log; chunks are read and decompressed by a read-ahead thread while the caller
+           decodes, so on a free second core decode can overlap
   cpu      CPU seconds of that decode, all threads (on a loaded machine wall time approaches this)
   ratio    decode / +decomp (the floor: raw + decompression); the target is < 1.5
 Each figure is the best of 5 interleaved runs; a first untimed decode warms the page cache and the
