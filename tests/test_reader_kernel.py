@@ -175,3 +175,21 @@ def test_kernel_runs_without_a_writable_cache_directory(tmp_path):
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120
     )
     assert done.returncode == 0, done.stderr
+
+
+def test_a_kernel_that_fails_to_compile_falls_back_to_numpy(monkeypatch, caplog):
+    from numba.core.errors import TypingError
+
+    def broken(*args):
+        raise TypingError("no compiler here")
+
+    monkeypatch.setattr(kernel, "_kernel", broken)
+    monkeypatch.setattr(kernel, "_broken", False)
+    cols = _columns(80, np.random.default_rng(7), np.uint16)
+    msg = cloud_msg(1, "f", cols)
+    got = decode_pointcloud2(msg)
+    again = decode_pointcloud2(msg)  # not retried: one warning
+    want = _numpy_decode(monkeypatch, msg)
+    _assert_same(got, want)
+    _assert_same(again, want)
+    assert kernel._broken and caplog.text.count("decoding with numpy") == 1
