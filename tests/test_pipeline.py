@@ -228,7 +228,7 @@ def test_geometry_in_worker_processes_gives_the_same_outputs(
     monkeypatch.setattr(pipeline, "GEOMETRY_TASK", 7)  # several tasks, results put back in order
     a, b = tmp_path / "a", tmp_path / "b"
     one = run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, workers=1)
-    two = run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
+    run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
     assert one.summary["accepted"] > 0
     for name in ("loop_candidates.csv", "keyframes.csv", "posegraph.g2o", "evaluation/summary.json"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
