@@ -126,18 +126,21 @@ class PoseTrack:
         self.static = self.static or static
 
     def _settle(self) -> None:
-        """Sort by stamp; of repeated stamps keep the sample written last (Slerp needs strict order)."""
+        """Sort by stamp; of repeated stamps keep the sample written last (Slerp needs strict order).
+        In place, keeping the arrays' room, so samples arriving out of order now and then cost one
+        nearly-sorted sort each time the track is next asked, not a copy per sample."""
         if not self._unsorted:
             return
         stamps = self._stamps[: self._n]
         order = np.argsort(stamps, kind="stable")
-        stamps = stamps[order]
-        last_of_run = np.ones(stamps.shape[0], dtype=bool)
-        last_of_run[:-1] = stamps[1:] != stamps[:-1]
+        sorted_stamps = stamps[order]
+        last_of_run = np.ones(sorted_stamps.shape[0], dtype=bool)
+        last_of_run[:-1] = sorted_stamps[1:] != sorted_stamps[:-1]
         idx = order[last_of_run]
-        self._stamps = self._stamps[: self._n][idx].copy()
-        self._values = self._values[: self._n][idx].copy()
-        self._n = self._stamps.size
+        n = idx.size
+        self._values[:n] = self._values[: self._n][idx]
+        self._stamps[:n] = stamps[idx]
+        self._n = n
         self._unsorted = False
 
     @property
@@ -161,7 +164,9 @@ class PoseTrack:
 
     @property
     def end_ns(self) -> int:
-        return int(self.stamps[-1])
+        if self._unsorted:  # the newest stamp, without sorting for it
+            return int(self._stamps[: self._n].max())
+        return int(self._stamps[self._n - 1])
 
     def __len__(self) -> int:
         self._settle()
@@ -208,7 +213,6 @@ class TfTree:
         for tr in tracks:
             self._tracks[(tr.parent, tr.child)] = tr
         self.edges: dict[str, PoseTrack] = {}
-        self.latest_dynamic_ns: int | None = None  # newest stamp of any moving link seen so far
         self._link(warn=True)
 
     def _link(self, warn: bool) -> None:
@@ -239,9 +243,6 @@ class TfTree:
             self._link(warn=False)
         else:
             _add_sample(track, s)
-        if not s.is_static:
-            latest = self.latest_dynamic_ns
-            self.latest_dynamic_ns = int(s.stamp_ns) if latest is None else max(latest, int(s.stamp_ns))
 
     def settle(self) -> None:
         self._link(warn=True)
@@ -491,21 +492,24 @@ class _PoseInputs:
         return self._gt
 
     def covers(self, stamp_ns: int, frame: str) -> bool:
-        """Whether every stream a scan at this stamp needs has samples past it (its pose is then
-        what the whole log would give, the extrinsic included)."""
+        """Whether every stream a scan at this stamp needs has samples past it, so that its pose
+        is what the whole log gives: the pose and ground-truth topics, and each moving link of
+        the extrinsic (a missing link is not covered: it may come later, as a late /tf_static)."""
         for t in self.tracks.values():
             if t.track is None or t.track.end_ns < stamp_ns:
                 return False
-        roles = self.roles
-        if roles.pose_source == "tf":
-            latest = self.tf.latest_dynamic_ns
-            return frame in self.tf.frames and latest is not None and latest >= stamp_ns
-        if roles.pose_source == "topic":
-            body = self.tracks[roles.pose_topic].track.child  # type: ignore[union-attr]
-            tf = self.tf
-            linked = body in tf.frames and frame in tf.frames and tf.connected(body, frame)
-            return not body or not frame or body == frame or linked
-        return True
+        if self.roles.pose_source != "topic":
+            return self.roles.pose_source == "file"
+        body = self.tracks[self.roles.pose_topic].track.child  # type: ignore[union-attr]
+        if not body or not frame or body == frame:
+            return True
+        tf = self.tf
+        if not (body in tf.frames and frame in tf.frames and tf.connected(body, frame)):
+            return False
+        up_b, up_f = tf.path_to_root(body), tf.path_to_root(frame)
+        common = next(f for f in up_f if f in set(up_b))
+        links = up_b[: up_b.index(common)] + up_f[: up_f.index(common)]
+        return all(tf.edges[c].static or tf.edges[c].end_ns >= stamp_ns for c in links)
 
 
 def pose_sources(log_) -> tuple[_PoseSource, _PoseSource | None]:
@@ -525,14 +529,6 @@ PENDING_CLOUDS = 50
 PENDING_SECONDS = 2.0
 
 
-@dataclass
-class _Placed:
-    stamp_ns: int
-    frame_id: str
-    index: int
-    pose: np.ndarray | None
-
-
 class _Placer:
     """Gives clouds their pose as they are released, counting what it skips."""
 
@@ -540,18 +536,16 @@ class _Placer:
         self.log_, self.inputs, self.keep = log_, inputs, keep
         self.skipped_pose = self.skipped_empty = self.missing_gt = self.posed = 0
         self.first_skip: str | None = None
-        self.placed: list[_Placed] = []  # every released cloud, to check against the whole log
         self.frame = ""
 
     def place(self, head, decode: Callable[[], Scan | None]) -> Iterator[PosedScan]:
         """`head`: stamp_ns, frame_id, index and num_points of a cloud; `decode` gives its Scan."""
+        self.frame = self.frame or head.frame_id
         if head.num_points == 0:
             self.skipped_empty += 1
             return
-        self.frame = self.frame or head.frame_id
         pose_src = self.inputs.pose_source(head.frame_id)
         pose = None if pose_src is None else pose_src.pose(head)
-        self.placed.append(_Placed(int(head.stamp_ns), head.frame_id, int(head.index), pose))
         if pose is None:
             self.skipped_pose += 1
             if self.first_skip is None:
@@ -579,14 +573,12 @@ class _Placer:
             extras["gt_frame"] = gt_src.fixed_frame
         yield PosedScan(scan=scan, pose=pose, gt_pose=gt_pose, extras=extras)
 
-    def finish(self, check: bool) -> None:
+    def finish(self) -> None:
         path = self.log_.path
         if self.posed == 0:
             self.inputs.pose_source(self.frame, final=True)  # the reason, when there is one
         if self.inputs.roles.gt_source == "topic":
             self.inputs.gt_source(final=True)
-        if check:
-            self._check_against_whole_log()
         pose_src = self.inputs.pose_source(self.frame)
         if self.skipped_pose:
             name = pose_src.name if pose_src is not None else "the pose source"
@@ -597,34 +589,6 @@ class _Placer:
         if self.missing_gt and gt_src is not None:
             log.warning(
                 "%s: %d scans have no ground-truth pose (outside %s)", path, self.missing_gt, gt_src.name
-            )
-
-    def _check_against_whole_log(self) -> None:
-        """Poses given before the last sample arrived, against the poses the whole log gives."""
-        worst, differ, late = 0.0, 0, 0
-        for p in self.placed:
-            src = self.inputs.pose_source(p.frame_id)
-            now = None if src is None else src.pose(p)
-            if p.pose is None:
-                late += now is not None
-            elif now is None:
-                differ += 1
-            else:
-                gap = float(np.abs(now - p.pose).max())
-                if gap > 1e-6:
-                    differ += 1
-                    worst = max(worst, gap)
-        if differ or late:
-            log.warning(
-                "%s: the pose samples run more than %d clouds or %.1f s behind the clouds: %d scans "
-                "were placed before all their pose samples arrived (off by up to %.3g) and %d skipped "
-                "whose pose came later",
-                self.log_.path,
-                PENDING_CLOUDS,
-                PENDING_SECONDS,
-                differ,
-                worst,
-                late,
             )
 
 
@@ -648,32 +612,71 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
     inputs = _PoseInputs(log_)
     placer = _Placer(log_, inputs, keep)
     stream = getattr(log_, "cloud_and_pose_stream", None)
-    if stream is None or getattr(log_.roles, "label_topic", None):
-        for s in log_.pose_samples(inputs.topics) if inputs.topics else ():
-            inputs.add(s)
-        inputs.finish()
-        inputs.pose_source(log_.cloud_frame() or "", final=True)
-        inputs.gt_source(final=True)
-        for scan in log_.scans():
-            yield from placer.place(scan, lambda scan=scan: scan)
-        placer.finish(check=False)
+    roles = log_.roles
+    if stream is None or getattr(roles, "label_topic", None) or roles.pose_source == "tf":
+        # A label topic needs its pairing; a TF chain can gain links (a new root) at any time.
+        yield from _two_passes(log_, placer, 0)
         return
     pending: deque = deque()
     span_ns = round(PENDING_SECONDS * 1e9)
-    for item in stream(inputs.topics):
-        if isinstance(item, PoseSample):
-            inputs.add(item)
-        else:
-            pending.append(item)
-        while pending and (
-            len(pending) > PENDING_CLOUDS
-            or pending[-1].stamp_ns - pending[0].stamp_ns > span_ns
-            or inputs.covers(pending[0].stamp_ns, pending[0].frame_id)
-        ):
+    again_from: int | None = None
+    items = stream(inputs.topics)
+    try:
+        for item in items:
+            if isinstance(item, PoseSample):
+                inputs.add(item)
+            else:
+                pending.append(item)
+            while pending:
+                head = pending[0]
+                if inputs.covers(head.stamp_ns, head.frame_id):
+                    pending.popleft()
+                    yield from placer.place(head, lambda head=head: log_.scan_of(head))
+                elif len(pending) > PENDING_CLOUDS or pending[-1].stamp_ns - head.stamp_ns > span_ns:
+                    again_from = head.index
+                    break
+                else:
+                    break
+            if again_from is not None:
+                break
+    finally:
+        items.close()
+    if again_from is None:
+        inputs.finish()
+        while pending:  # the end of the log: these have every sample there is
             head = pending.popleft()
             yield from placer.place(head, lambda head=head: log_.scan_of(head))
+        placer.finish()
+        return
+    log.info(
+        "%s: the poses of cloud %d did not come within %d clouds or %.1f s (a late /tf_static, or "
+        "a lagging or missing pose stream); reading the poses first, then the clouds from it on",
+        log_.path,
+        again_from,
+        PENDING_CLOUDS,
+        PENDING_SECONDS,
+    )
+    pending.clear()
+    placer.inputs = _PoseInputs(log_)
+    yield from _two_passes(log_, placer, again_from)
+
+
+def _two_passes(log_, placer: _Placer, first_index: int) -> Iterator[PosedScan]:
+    """Every pose sample first, then the clouds from `first_index` on (a label topic's pairing
+    needs `scans()`; otherwise undecoded clouds, so `keep` still spares decoding)."""
+    inputs = placer.inputs
+    for s in log_.pose_samples(inputs.topics) if inputs.topics else ():
+        inputs.add(s)
     inputs.finish()
-    while pending:
-        head = pending.popleft()
-        yield from placer.place(head, lambda head=head: log_.scan_of(head))
-    placer.finish(check=True)
+    inputs.pose_source(log_.cloud_frame() or "", final=True)
+    inputs.gt_source(final=True)
+    stream = getattr(log_, "cloud_and_pose_stream", None)
+    if stream is None or getattr(log_.roles, "label_topic", None):
+        for scan in log_.scans():
+            if scan.index >= first_index:
+                yield from placer.place(scan, lambda scan=scan: scan)
+    else:
+        for cloud in stream([]):
+            if cloud.index >= first_index:
+                yield from placer.place(cloud, lambda cloud=cloud: log_.scan_of(cloud))
+    placer.finish()

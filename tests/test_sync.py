@@ -204,7 +204,13 @@ def _delayed(msgs: list[Msg], topics: set[str], delay_ns: int) -> list[Msg]:
 
 
 @pytest.mark.parametrize("fmt", ["mcap-zstd", "ros1"])
-def test_one_pass_waits_for_late_pose_samples_and_a_late_static_extrinsic(tmp_path, fmt, caplog):
+@pytest.mark.parametrize("window_s", [2.0, 0.25])  # the log fits in the window / it does not
+def test_one_pass_waits_for_late_pose_samples_and_a_late_static_extrinsic(
+    tmp_path, fmt, window_s, caplog, monkeypatch
+):
+    import sgpr_logs.sync as sync
+
+    monkeypatch.setattr(sync, "PENDING_SECONDS", window_s)
     # Odometry 0.35 s late, and /tf_static only after the last cloud: every pose is still exact.
     msgs = _delayed(sim_messages(n_scans=8), {"/odom", "/ground_truth/odom", "/tf"}, 350_000_000)
     msgs = _delayed(msgs, {"/tf_static"}, 5_000_000_000)
@@ -265,38 +271,26 @@ def test_keep_decodes_only_the_kept_clouds(tmp_path, monkeypatch):
     np.testing.assert_array_equal(kept[1].scan.xyz, every[2].scan.xyz)
 
 
-def test_pose_samples_later_than_the_cloud_window_warn(tmp_path, monkeypatch, caplog):
+def test_pose_samples_later_than_the_cloud_window_read_the_poses_first(tmp_path, monkeypatch, caplog):
     import sgpr_logs.sync as sync
 
     monkeypatch.setattr(sync, "PENDING_CLOUDS", 2)
-    # Odometry 1 s late: more than 2 clouds (0.2 s) behind, so the first clouds go out without it.
+    # Odometry 1 s late: more than 2 clouds (0.2 s) behind, so the clouds cannot wait for it.
     msgs = _delayed(sim_messages(n_scans=8), {"/odom"}, 1_000_000_000)
     path = write_log(tmp_path / "lag.mcap", "mcap", msgs)
-    with caplog.at_level(logging.WARNING), open_log(path) as log:
+    with caplog.at_level(logging.INFO), open_log(path) as log:
         out = list(posed_scans(log))
-    assert 0 < len(out) < 8
-    assert "run more than 2 clouds or 2.0 s behind the clouds" in caplog.text
+    assert [ps.scan.index for ps in out] == list(range(8))  # nothing lost, nothing twice
+    for ps in out:
+        np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
+    assert "reading the poses first" in caplog.text
 
 
-def test_a_ground_truth_that_ends_early_holds_clouds_for_seconds_not_to_the_end(tmp_path, monkeypatch):
+def test_a_ground_truth_that_ends_early_stops_the_waiting_within_the_window(tmp_path, monkeypatch, caplog):
+    import re
+
     import sgpr_logs.sync as sync
-    from sgpr_logs.reader.log import CloudMessage, Log
 
-    arrived = [0]
-    waiting: list[int] = []  # per released cloud: how many newer clouds had been read by then
-    real_stream, real_place = Log.cloud_and_pose_stream, sync._Placer.place
-
-    def stream(self, topics):
-        for item in real_stream(self, topics):
-            arrived[0] += isinstance(item, CloudMessage)
-            yield item
-
-    def place(self, head, decode):
-        waiting.append(arrived[0] - head.index - 1)
-        return real_place(self, head, decode)
-
-    monkeypatch.setattr(Log, "cloud_and_pose_stream", stream)
-    monkeypatch.setattr(sync._Placer, "place", place)
     monkeypatch.setattr(sync, "PENDING_SECONDS", 0.25)
     # Ground truth stops after 0.3 s: it never covers the later clouds.
     cut = T0 + 300_000_000
@@ -304,8 +298,49 @@ def test_a_ground_truth_that_ends_early_holds_clouds_for_seconds_not_to_the_end(
         m for m in sim_messages(n_scans=12) if not (m.topic == "/ground_truth/odom" and m.log_time_ns > cut)
     ]
     path = write_log(tmp_path / "gt_short.mcap", "mcap", msgs)
-    with open_log(path) as log:
+    with caplog.at_level(logging.INFO), open_log(path) as log:
         out = list(posed_scans(log))
-    assert len(out) == 12 and sum(ps.gt_pose is None for ps in out) >= 8
-    # Clouds the ground truth cannot cover leave once 0.25 s of newer ones (3 at 10 Hz) wait.
-    assert max(waiting[:-4]) <= 3 and max(waiting[:-4]) >= 2
+    assert [ps.scan.index for ps in out] == list(range(12))
+    assert sum(ps.gt_pose is None for ps in out) >= 8
+    for ps in out:
+        np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
+    # The first cloud the ground truth misses (at 0.357 s) waited 0.25 s of clouds, not the log.
+    first = re.search(r"the poses of cloud (\d+) did not come", caplog.text)
+    assert first is not None and int(first.group(1)) == 3
+
+
+def test_out_of_order_pose_samples_sort_while_the_track_is_asked():
+    rng = np.random.default_rng(0)
+    n = 20_000
+    stamps = np.arange(n, dtype=np.int64) * 10_000_000
+    swap = rng.random(n - 1) < 0.3
+    for i in np.flatnonzero(swap)[::2]:
+        stamps[i], stamps[i + 1] = stamps[i + 1], stamps[i]
+    tr = PoseTrack.empty("odom", "base")
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    for k, st in enumerate(stamps):
+        tr.append(int(st), np.array([k, 0.0, 0.0]), q)
+        if k % 10 == 0:
+            assert tr.end_ns >= st
+            tr.at(int(st), 0)
+    assert len(tr) == n and np.all(np.diff(tr.stamps) > 0)
+    np.testing.assert_allclose(tr.translations[:, 0], np.argsort(stamps, kind="stable"))
+
+
+def test_the_first_cloud_decoded_failing_is_an_error_even_after_clouds_without_a_pose(tmp_path):
+    from reader_log_fixtures import PC2, cloud_msg
+
+    from sgpr_logs.errors import MessageDecodeError
+
+    def no_x(stamp_ns):  # y and z only: not a cloud of points
+        return cloud_msg(stamp_ns, "lidar", {"y": np.zeros(5, np.float32), "z": np.zeros(5, np.float32)})
+
+    msgs = [m for m in sim_messages(n_scans=4) if m.topic != "/lidar/points"]
+    early = T0 - 5_000_000_000  # long before any pose: placed nowhere, never decoded
+    msgs.append(Msg("/lidar/points", PC2, early, no_x(early)))
+    for i in range(4):
+        stamp = T0 + 57_000_000 + i * 100_000_000
+        msgs.append(Msg("/lidar/points", PC2, stamp + 5000, no_x(stamp)))
+    path = write_log(tmp_path / "nox.mcap", "mcap", msgs)
+    with open_log(path) as log, pytest.raises(MessageDecodeError):
+        list(posed_scans(log))

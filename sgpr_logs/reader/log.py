@@ -83,6 +83,7 @@ class Log:
                 self.partial_roles = resolve_roles(container.topics(), options, require_cloud=False)
         self._first_cloud = None
         self._warned_zero = False
+        self._decoded_any = False  # whether scan_of has decoded a cloud yet
 
     # -- description -----------------------------------------------------------------------
 
@@ -202,9 +203,13 @@ class Log:
             yield from pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log, zero_stamp)
 
     def scan_of(self, cloud: CloudMessage) -> Scan | None:
-        """The points of a cloud from `cloud_and_pose_stream` (None: undecodable, with a warning)."""
+        """The points of a cloud from `cloud_and_pose_stream` (None: undecodable, with a warning).
+        The first cloud decoded failing is an error, as the first cloud of `scans()` is: clouds
+        skipped before it (no pose, not a keyframe) were never decoded."""
         require = self.roles.label_field != DEFAULT_LABEL_FIELD
-        return self._scan(cloud.raw, cloud.msg, cloud.index, require, None)
+        first = not self._decoded_any
+        self._decoded_any = True
+        return self._scan(cloud.raw, cloud.msg, cloud.index, require, None, first=first)
 
     def _decode_cloud(self, raw: RawMessage, index: int):
         """The decoded message, or None for an undecodable one after the first (a damaged log
@@ -219,11 +224,13 @@ class Log:
             log.warning("%s: %s message %d skipped: %s", self.path, raw.topic, index, exc.message)
             return None
 
-    def _scan(self, raw: RawMessage, msg, index: int, require_label: bool, labels) -> Scan | None:
+    def _scan(
+        self, raw: RawMessage, msg, index: int, require_label: bool, labels, first: bool | None = None
+    ) -> Scan | None:
         try:
             cloud = decode_pointcloud2(msg, self.roles.label_field, require_label, labels)
         except (MessageDecodeError, LabelError) as exc:
-            if index == 0 or isinstance(exc, LabelError):
+            if (index == 0 if first is None else first) or isinstance(exc, LabelError):
                 raise type(exc)(exc.message, path=self.path, topic=raw.topic, option=exc.option) from None
             log.warning("%s: %s message %d skipped: %s", self.path, raw.topic, index, exc.message)
             return None
