@@ -17,6 +17,7 @@ import heapq
 import io
 import logging
 import mmap
+import os
 import struct
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -29,9 +30,12 @@ log = logging.getLogger(__name__)
 
 OP_MSG_DATA, OP_BAG_HEADER, OP_CHUNK, OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
 _U32 = struct.Struct("<I")
+IndexedMessage = tuple[object, int, memoryview]  # (rosbags connection, log time ns, data)
 
 
 MAP_MIN = 1 << 20  # chunks at least this large are mapped rather than read
+MAP_WINDOW = 16 << 20  # adjacent chunks are mapped together up to this many bytes
+WINDOW_GAP = 1 << 16  # "adjacent": at most this many bytes (index records) between them
 # Map and fault the pages in at once (in the read-ahead thread), so the decoder never page-faults.
 _MAP_FLAGS = getattr(mmap, "MAP_SHARED", 0) | getattr(mmap, "MAP_POPULATE", 0)
 _CAN_MAP = hasattr(mmap, "MAP_SHARED") and hasattr(mmap, "PROT_READ")
@@ -147,42 +151,98 @@ def supports_indexed_messages(reader) -> bool:
     return "none" in decompressors and all(hasattr(reader, a) for a in ("indexes", "chunks", "connections"))
 
 
-def indexed_messages(fh: BinaryIO, reader, connections: list) -> Iterator[tuple[object, int, memoryview]]:
+def _windows(reader, connections: list, identity, size: int) -> dict[int, tuple[int, int]]:
+    """Chunk position -> (start, length) of the file range mapped for it: runs of adjacent
+    uncompressed chunks that hold the connections' messages share one range of up to MAP_WINDOW
+    bytes, so one map (and one unmap, and one read-ahead hand-off) serves several chunks."""
+    wanted = sorted({e.chunk_pos for c in connections for e in reader.indexes[c.id]})
+    out: dict[int, tuple[int, int]] = {}
+    run: list[int] = []
+    start = end = 0
+
+    def close() -> None:
+        for pos in run:
+            out[pos] = (start, end - start)
+
+    for pos in wanted:
+        chunk = reader.chunks[pos]
+        stop = chunk.datapos + chunk.datasize
+        if chunk.decompressor is not identity or stop > size:
+            continue  # read alone (a chunk past the end of the file fails alone, as before)
+        if run and pos - end <= WINDOW_GAP and stop - start <= MAP_WINDOW:
+            run.append(pos)
+            end = max(end, stop)
+            continue
+        close()
+        run, start, end = [pos], chunk.datapos, stop
+    close()
+    return out
+
+
+def indexed_batches(fh: BinaryIO, reader, connections: list) -> Iterator[list[IndexedMessage]]:
     """(connection, log time ns, data) of the connections' messages in the order rosbags'
-    `Reader.messages` gives them (by time; ties by connection order, then index order), each
-    data a view of its chunk: uncompressed chunks mapped, compressed ones decompressed once.
-    Raises where rosbags would on a damaged chunk (ValueError, struct.error, KeyError, or the
-    decompressor's error)."""
+    `Reader.messages` gives them (by time; ties by connection order, then index order), in one
+    list per mapped file range (`_windows`) or compressed chunk, each data a view of its chunk:
+    uncompressed chunks mapped, compressed ones decompressed once. Raises where rosbags would on
+    a damaged chunk (ValueError, struct.error, KeyError, or the decompressor's error), after the
+    batch of the messages before the damage."""
     from rosbags.rosbag1.reader import decompressors
 
     identity = decompressors["none"]
     connmap = {c.id: c for c in reader.connections}
+    windows = _windows(reader, connections, identity, os.fstat(fh.fileno()).st_size)
     current, buf = None, memoryview(b"")
-    for entry in heapq.merge(*[reader.indexes[c.id] for c in connections]):
-        if entry.chunk_pos != current:
-            chunk = reader.chunks[entry.chunk_pos]
-            if chunk.decompressor is identity:
-                buf = _chunk_bytes(fh, chunk.datapos, chunk.datasize)
-            else:
-                buf = memoryview(chunk.decompressor(bytes(_chunk_bytes(fh, chunk.datapos, chunk.datasize))))
-            current = entry.chunk_pos
-        pos = entry.offset
-        while True:  # connection records may sit between the index's offset and the message
-            (hlen,) = _U32.unpack_from(buf, pos)
-            if pos + 8 + hlen > len(buf):
-                raise ValueError(f"a record header runs past its chunk at byte {chunk.datapos}")
-            header = _fields(buf[pos + 4 : pos + 4 + hlen])
-            (dlen,) = _U32.unpack_from(buf, pos + 4 + hlen)
-            start = pos + 8 + hlen
-            if start + dlen > len(buf):
-                raise ValueError(f"a record's data runs past its chunk at byte {chunk.datapos}")
-            op = header["op"][0]
-            if op != OP_CONNECTION:
-                break
-            pos = start + dlen
-        if op != OP_MSG_DATA:
-            raise ValueError(f"the index points at no message in the chunk at byte {chunk.datapos}")
-        yield connmap[_U32.unpack(header["conn"])[0]], entry.time, buf[start : start + dlen]
+    window, wbuf = None, memoryview(b"")
+    batch: list[IndexedMessage] = []
+    u32 = _U32.unpack_from
+    try:
+        for entry in heapq.merge(*[reader.indexes[c.id] for c in connections]):
+            if entry.chunk_pos != current:
+                chunk = reader.chunks[entry.chunk_pos]
+                where = windows.get(entry.chunk_pos)
+                if batch and (where is None or where != window):
+                    yield batch
+                    batch = []
+                if where is not None:
+                    if where != window:
+                        window, wbuf = where, _chunk_bytes(fh, *where)
+                    offset = chunk.datapos - where[0]
+                    buf = wbuf[offset : offset + chunk.datasize]
+                elif chunk.decompressor is identity:
+                    window, buf = None, _chunk_bytes(fh, chunk.datapos, chunk.datasize)
+                else:
+                    raw = bytes(_chunk_bytes(fh, chunk.datapos, chunk.datasize))
+                    window, buf = None, memoryview(chunk.decompressor(raw))
+                current = entry.chunk_pos
+            pos = entry.offset
+            while True:  # connection records may sit between the index's offset and the message
+                (hlen,) = u32(buf, pos)
+                if pos + 8 + hlen > len(buf):
+                    raise ValueError(f"a record header runs past its chunk at byte {chunk.datapos}")
+                header = _fields(buf[pos + 4 : pos + 4 + hlen])
+                (dlen,) = u32(buf, pos + 4 + hlen)
+                start = pos + 8 + hlen
+                if start + dlen > len(buf):
+                    raise ValueError(f"a record's data runs past its chunk at byte {chunk.datapos}")
+                op = header["op"][0]
+                if op != OP_CONNECTION:
+                    break
+                pos = start + dlen
+            if op != OP_MSG_DATA:
+                raise ValueError(f"the index points at no message in the chunk at byte {chunk.datapos}")
+            batch.append((connmap[u32(header["conn"])[0]], entry.time, buf[start : start + dlen]))
+    except Exception:
+        if batch:
+            yield batch  # the messages before the damage; the error follows on the next step
+        raise
+    if batch:
+        yield batch
+
+
+def indexed_messages(fh: BinaryIO, reader, connections: list) -> Iterator[IndexedMessage]:
+    """The messages of `indexed_batches`, one at a time."""
+    for batch in indexed_batches(fh, reader, connections):
+        yield from batch
 
 
 class Ros1LinearContainer:

@@ -7,6 +7,7 @@ ROS 2 Humble type store.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import threading
 from collections import OrderedDict
@@ -17,6 +18,9 @@ from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import RawMessage, TopicInfo
 
 log = logging.getLogger(__name__)
+
+BATCHES_AHEAD = 2  # chunks (batches of messages) read ahead of the caller
+RUN = 64  # messages per batch where rosbags' own reader yields them one at a time
 
 
 # Type stores by the definitions they hold: rosbags generates a deserializer per type and store on
@@ -40,16 +44,77 @@ def _shared_store(is2: bool, store):
         return shared
 
 
+def _runs(it: Iterator) -> Iterator[list]:
+    """Consecutive items of `it` in lists of up to RUN; an error follows the items before it."""
+    run: list = []
+    try:
+        for item in it:
+            run.append(item)
+            if len(run) == RUN:
+                yield run
+                run = []
+    except Exception:
+        if run:
+            yield run
+        raise
+    if run:
+        yield run
+
+
+@functools.lru_cache(maxsize=16)
+def _ros1_store(definitions: tuple[tuple[str, str, str], ...]):
+    """The type store of a ROS 1 bag's connections ((msgtype, definition, md5sum), ...), built
+    and checked as rosbags' AnyReader builds it, once per process: parsing the definitions and
+    generating their classes costs about 3 ms, each time a bag is opened."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    types: dict = {}
+    digests: dict[str, str] = {}
+    for msgtype, text, digest in definitions:
+        types.update(get_types_from_msg(text, msgtype))
+        if digest:
+            digests[msgtype] = digest
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)
+    for msgtype, digest in digests.items():
+        if (have := store.generate_msgdef(msgtype)[1]) != digest:
+            raise AnyReaderError(f"Message type {msgtype!r} hash mismatch {have} != {digest}")
+    return store
+
+
+@functools.cache
+def _any_reader():
+    """rosbags' AnyReader, whose ROS 1 type store comes from `_ros1_store`."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.interfaces import MessageDefinitionFormat
+
+    class CachedTypesReader(AnyReader):
+        def _open(self) -> None:
+            if self.is2 or self.stack is None:
+                return super()._open()
+            for reader in self.readers:
+                self.stack.enter_context(reader)
+            connections = [c for reader in self.readers for c in reader.connections]
+            if any(c.msgdef.format != MessageDefinitionFormat.MSG for c in connections):
+                raise AnyReaderError("a ROS 1 connection without a message definition")
+            self.connections = connections
+            self.typestore = _ros1_store(tuple((c.msgtype, c.msgdef.data, c.digest) for c in connections))
+            return None
+
+    return CachedTypesReader
+
+
 class RosbagsContainer:
     """A rosbags-readable bag, opened once and kept open while the log is used."""
 
     def __init__(self, path: Path, *, kind: str) -> None:
-        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.highlevel import AnyReaderError
         from rosbags.typesys import Stores, get_typestore
 
         self.path = path
         self.kind = kind
-        self._reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+        self._reader = _any_reader()([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         try:
             self._reader.open()
         except (AnyReaderError, OSError, ValueError, KeyError) as exc:
@@ -84,33 +149,35 @@ class RosbagsContainer:
         return (self._reader.start_time, self._reader.end_time)
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
-        """The messages of the topics in file order, read (and decompressed) one step ahead on a
-        worker thread while the caller decodes."""
+        """The messages of the topics in file order, read (and decompressed) a chunk ahead on a
+        worker thread while the caller decodes; one queue hand-off per chunk, not per message."""
         from sgpr_logs.reader.read_ahead import read_ahead
 
         wanted = set(topics)
         conns = [c for c in self._reader.connections if c.topic in wanted]
         if not conns:
             return
-        yield from read_ahead(lambda: self._messages(conns), depth=16)
+        for batch in read_ahead(lambda: self._batches(conns), depth=BATCHES_AHEAD):
+            yield from batch
 
-    def _messages(self, conns: list) -> Iterator[RawMessage]:
-        from sgpr_logs.reader.ros1_linear import indexed_messages, supports_indexed_messages
+    def _batches(self, conns: list) -> Iterator[list[RawMessage]]:
+        from sgpr_logs.reader.ros1_linear import indexed_batches, supports_indexed_messages
 
         with contextlib.ExitStack() as stack:
             readers = self._reader.readers
             if not self._reader.is2 and len(readers) == 1 and supports_indexed_messages(readers[0]):
                 # The same messages in the same order as rosbags' reader, without its copies.
                 fh = stack.enter_context(self.path.open("rb"))
-                it = indexed_messages(fh, readers[0], conns)
+                it = indexed_batches(fh, readers[0], conns)
             else:
-                it = self._reader.messages(connections=conns)
+                it = _runs(self._reader.messages(connections=conns))
             yield from self._guarded(it)
 
-    def _guarded(self, it: Iterator) -> Iterator[RawMessage]:
+    def _guarded(self, it: Iterator[list]) -> Iterator[list[RawMessage]]:
+        encoding = self._encoding
         while True:
             try:
-                conn, stamp, data = next(it)
+                batch = next(it)
             except StopIteration:
                 return
             except Exception as exc:  # a damaged chunk or index ends the stream, with a warning
@@ -123,7 +190,7 @@ class RosbagsContainer:
                         exc,
                     )
                 return
-            yield RawMessage(conn.topic, conn.msgtype, int(stamp), data, self._encoding)
+            yield [RawMessage(c.topic, c.msgtype, int(stamp), data, encoding) for c, stamp, data in batch]
 
     def decode(self, raw: RawMessage) -> object:
         from rosbags.serde import SerdeError
