@@ -399,12 +399,31 @@ _worker_graph_of: Callable | None = None  # the builder, in a graph worker proce
 GRAPH_WORKER_NICENESS = 5
 
 
+def _quiet_worker() -> None:
+    """Ctrl-C is the parent's to handle: a worker dying of it would print its own traceback."""
+    import contextlib
+    import signal
+
+    with contextlib.suppress(ValueError, OSError):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _can_fork() -> bool:
+    """Fork only on Linux: macOS lists it but its system libraries are unsafe after a fork, and
+    spawned workers would re-import the caller's script (an unguarded one would never end)."""
+    import sys
+    from multiprocessing import get_all_start_methods
+
+    return sys.platform.startswith("linux") and "fork" in get_all_start_methods()
+
+
 def _init_graph_worker(graph_of: Callable) -> None:
     import contextlib
     import os
 
     global _worker_graph_of
     _worker_graph_of = graph_of
+    _quiet_worker()
     # The reader feeds the workers: when the cores are short it should be the one that runs.
     with contextlib.suppress(AttributeError, OSError):
         os.nice(GRAPH_WORKER_NICENESS)
@@ -421,24 +440,26 @@ def _graph_pool(graph_of: Callable, workers: int):
     Processes, not threads: building a graph is many medium-sized numpy calls, and in threads
     they wait for the GIL behind the reader (first 90 s of the bench drive, 2 cores: 2 threads
     no faster than 1). The workers are forked at once, before the reader starts its threads, so
-    they copy a quiet process and never re-import the caller's script; where fork does not exist
-    they are spawned. A builder that cannot be sent to a process (a test's closure) gets threads.
+    they copy a quiet process and never re-import the caller's script. Where fork is not safe
+    (not Linux), and for a builder that cannot be sent to a process (a test's closure): threads.
     """
     if workers <= 1:
         return None, None
-    from multiprocessing import get_all_start_methods, get_context
+    from multiprocessing import get_context
     from multiprocessing.reduction import ForkingPickler
 
     try:
         ForkingPickler.dumps(graph_of)
+        processes = _can_fork()
     except Exception:  # a local function: threads share it
+        processes = False
+    if not processes:
         pool = ThreadPoolExecutor(workers, thread_name_prefix="graphs")
         return pool, lambda xyz, labels: pool.submit(_timed_graph, graph_of, xyz, labels)
     from concurrent.futures import ProcessPoolExecutor
 
-    method = "fork" if "fork" in get_all_start_methods() else "spawn"
     procs = ProcessPoolExecutor(
-        workers, mp_context=get_context(method), initializer=_init_graph_worker, initargs=(graph_of,)
+        workers, mp_context=get_context("fork"), initializer=_init_graph_worker, initargs=(graph_of,)
     )
     for job in [procs.submit(int, 0) for _ in range(workers)]:  # start them now
         job.result()
@@ -580,14 +601,20 @@ def _verify_one(q: int, ms: list[int], graphs: list, cfg: DetectConfig) -> list:
     )
 
 
-_FORKED_GRAPHS: tuple[list, DetectConfig] | None = None  # what forked geometry workers inherit
+_geometry_inputs: tuple[list, DetectConfig] | None = None  # in a forked geometry worker
 GEOMETRY_TASK = 64  # queries per task handed to a geometry worker
 GEOMETRY_MIN_PARALLEL = 256  # fewer queries are checked here: forking would cost more than it saves
 
 
+def _init_geometry_worker(graphs: list, cfg: DetectConfig) -> None:
+    global _geometry_inputs
+    _geometry_inputs = (graphs, cfg)  # inherited through the fork, not pickled
+    _quiet_worker()
+
+
 def _verify_in_worker(shortlists: list[tuple[int, list[int]]]) -> list[list]:
-    assert _FORKED_GRAPHS is not None
-    graphs, cfg = _FORKED_GRAPHS
+    assert _geometry_inputs is not None
+    graphs, cfg = _geometry_inputs
     return [_verify_one(q, ms, graphs, cfg) for q, ms in shortlists]
 
 
@@ -597,23 +624,22 @@ def _verify_shortlists(
     """Each (query, matches) checked, results in order; on `cfg.workers` forked processes when
     there are many (they inherit the graphs, so a task is just indices). Every pair is seeded by
     (seed, query, match), so where a shortlist runs does not change its results."""
-    from multiprocessing import get_all_start_methods, get_context
-
-    if cfg.workers <= 1 or len(shortlists) < GEOMETRY_MIN_PARALLEL or "fork" not in get_all_start_methods():
+    if cfg.workers <= 1 or len(shortlists) < GEOMETRY_MIN_PARALLEL or not _can_fork():
         for q, ms in shortlists:
             yield _verify_one(q, ms, graphs, cfg)
         return
     from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
 
-    global _FORKED_GRAPHS
-    _FORKED_GRAPHS = (graphs, cfg)
+    pool = ProcessPoolExecutor(
+        cfg.workers, mp_context=get_context("fork"), initializer=_init_geometry_worker, initargs=(graphs, cfg)
+    )
     try:
-        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("fork")) as pool:
-            tasks = [shortlists[i : i + GEOMETRY_TASK] for i in range(0, len(shortlists), GEOMETRY_TASK)]
-            for job in [pool.submit(_verify_in_worker, t) for t in tasks]:
-                yield from job.result()
-    finally:
-        _FORKED_GRAPHS = None
+        tasks = [shortlists[i : i + GEOMETRY_TASK] for i in range(0, len(shortlists), GEOMETRY_TASK)]
+        for job in [pool.submit(_verify_in_worker, t) for t in tasks]:
+            yield from job.result()
+    finally:  # on an error (or Ctrl-C) the tasks not started yet are dropped, not run
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _candidate_frame(

@@ -232,7 +232,20 @@ def test_geometry_in_worker_processes_gives_the_same_outputs(
     assert one.summary["accepted"] > 0
     for name in ("loop_candidates.csv", "keyframes.csv", "posegraph.g2o", "evaluation/summary.json"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
-    assert pipeline._FORKED_GRAPHS is None  # nothing left behind for a later fork
+    assert pipeline._geometry_inputs is None  # the workers' inputs never touch this process
+
+
+def test_without_fork_workers_are_threads_with_the_same_outputs(
+    log_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sgpr_logs.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "GEOMETRY_MIN_PARALLEL", 1)
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, workers=2)
+    monkeypatch.setattr(pipeline, "_can_fork", lambda: False)  # as on macOS or Windows
+    run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
+    assert (a / "loop_candidates.csv").read_bytes() == (b / "loop_candidates.csv").read_bytes()
 
 
 def test_all_queries_gives_each_query_its_best_match(log_path: Path) -> None:
