@@ -335,10 +335,14 @@ def _raw_messages(path, topics, zero_copy: bool, monkeypatch):
 
 @pytest.mark.parametrize("compression", ["none", "bz2"])
 @pytest.mark.parametrize("map_min", [0, 1 << 40])  # every chunk mapped / every chunk read
-def test_ros1_messages_without_copies_are_rosbags_messages(tmp_path, monkeypatch, compression, map_min):
+@pytest.mark.parametrize("map_window", [0, 200_000, 16 << 20])  # chunks alone / a few / all together
+def test_ros1_messages_without_copies_are_rosbags_messages(
+    tmp_path, monkeypatch, compression, map_min, map_window
+):
     from sgpr_logs.reader import ros1_linear
 
     monkeypatch.setattr(ros1_linear, "MAP_MIN", map_min)
+    monkeypatch.setattr(ros1_linear, "MAP_WINDOW", map_window)
     path = _write_bag(tmp_path / "b.bag", compression, chunk_threshold=64 * 1024)
     for topics in (["/lidar/points"], ["/lidar/points", "/odom", "/tf", "/tf_static"], ["/odom"]):
         fast, kind = _raw_messages(path, topics, True, monkeypatch)
@@ -379,6 +383,70 @@ def test_damaged_chunk_of_an_indexed_ros1_bag(tmp_path, monkeypatch, caplog, com
         slow, _ = _raw_messages(path, topics, False, monkeypatch)
     assert 0 < len(fast) < len(whole) and fast == slow and fast == whole[: len(fast)]
     assert "damaged bag" in caplog.text
+
+
+def test_adjacent_ros1_chunks_share_one_map_and_one_batch(tmp_path, monkeypatch):
+    """Uncompressed chunks next to each other are mapped as one range and handed over as one
+    batch, in rosbags' order; a range never passes MAP_WINDOW (unless one chunk does)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag1.reader import decompressors
+
+    from sgpr_logs.reader import ros1_linear
+
+    monkeypatch.setattr(ros1_linear, "MAP_WINDOW", 200_000)
+    path = _write_bag(tmp_path / "b.bag", "none", chunk_threshold=64 * 1024)
+    with AnyReader([path]) as r, path.open("rb") as fh:
+        reader = r.readers[0]
+        conns = list(r.connections)
+        windows = ros1_linear._windows(reader, conns, decompressors["none"], path.stat().st_size)
+        batches = list(ros1_linear.indexed_batches(fh, reader, conns))
+        expected = [(c.id, t, bytes(d)) for c, t, d in r.messages(connections=conns)]
+        chunks = dict(reader.chunks)
+    ranges = set(windows.values())
+    assert len(windows) == len(chunks) > len(ranges) > 1
+    for start, size in ranges:
+        inside = [chunks[p] for p, w in windows.items() if w == (start, size)]
+        assert size <= 200_000 or len(inside) == 1
+        assert start == min(c.datapos for c in inside)
+        assert start + size == max(c.datapos + c.datasize for c in inside)
+    assert len(ranges) <= len(batches) < len(expected)
+    assert [(c.id, t, bytes(d)) for b in batches for c, t, d in b] == expected
+
+
+def test_ros1_type_store_is_built_once_and_checked_like_rosbags(tmp_path):
+    """A bag opened again reuses its parsed definitions; a connection whose md5sum does not match
+    its definition fails to open as it does in rosbags' own AnyReader."""
+    from reader_log_fixtures import TS1, to_ros1
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.rosbag1 import Writer
+
+    from sgpr_logs.reader import rosbags_container
+    from sgpr_logs.reader.rosbags_container import RosbagsContainer
+
+    msgs = sim_messages(n_scans=2, points=100)
+    path = write_log(tmp_path / "one.bag", "ros1", msgs)
+    RosbagsContainer(path, kind="ros1 bag").close()
+    hits = rosbags_container._ros1_store.cache_info().hits
+    c = RosbagsContainer(path, kind="ros1 bag")
+    assert rosbags_container._ros1_store.cache_info().hits == hits + 1
+    with AnyReader([path]) as plain:
+        assert c._reader.typestore.fielddefs == plain.typestore.fielddefs
+        assert [x.msgtype for x in c._reader.connections] == [x.msgtype for x in plain.connections]
+    c.close()
+
+    bad = tmp_path / "bad.bag"
+    cloud = next(m for m in msgs if m.topic == "/lidar/points")
+    with Writer(bad) as w:
+        msgdef, _ = TS1.generate_msgdef(PC2)
+        conn = w.add_connection("/lidar/points", PC2, msgdef=msgdef, md5sum="0" * 32)
+        w.write(conn, cloud.log_time_ns, TS1.serialize_ros1(to_ros1(cloud.msg), PC2))
+    with pytest.raises(AnyReaderError, match="hash mismatch") as theirs, AnyReader([bad]):
+        pass
+    with pytest.raises(AnyReaderError, match="hash mismatch") as ours, rosbags_container._any_reader()([bad]):
+        pass
+    assert str(ours.value) == str(theirs.value)
+    with pytest.raises(LogReadError, match="hash mismatch"):
+        RosbagsContainer(bad, kind="ros1 bag")
 
 
 def test_bags_with_the_same_definitions_share_one_type_store(tmp_path):
