@@ -60,6 +60,7 @@ class Keyframer:
     def __init__(self, config: KeyframeConfig | None = None) -> None:
         self.config = KeyframeConfig() if config is None else config
         self._last: Keyframe | None = None
+        self._before: Keyframe | None = None  # the keyframe before the last, for `retract`
         self._count = 0
         self._seen = 0
         self._cos_limit = (
@@ -98,9 +99,17 @@ class Keyframer:
             if not self._far_enough(last, stamp_ns, pose):
                 return None
         kf = Keyframe(self._count, scan_index, int(stamp_ns), pose.copy())
+        self._before = self._last
         self._last = kf
         self._count += 1
         return kf
+
+    def retract(self) -> None:
+        """Take back the keyframe just accepted (its cloud turned out empty or undecodable), so
+        spacing goes on from the one before, as if that scan had never been offered."""
+        if self._last is not None and self._count > 0:
+            self._last, self._count = getattr(self, "_before", None), self._count - 1
+            self._before = None
 
     def _far_enough(self, last: Keyframe, stamp_ns: int, pose: np.ndarray) -> bool:
         cfg = self.config

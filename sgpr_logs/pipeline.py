@@ -96,8 +96,20 @@ def _real_keyframer(cfg: DetectConfig) -> Callable[[int, np.ndarray, int], bool]
         "time_s": cfg.keyframe_time_s,
     }
     kwargs = {k: v for k, v in wanted.items() if v is not None and k in names}
-    keyframer = Keyframer(KeyframeConfig(**kwargs))
-    return lambda stamp_ns, pose, index: keyframer.accept(stamp_ns, pose, index) is not None
+    return _KeyframeFilter(Keyframer(KeyframeConfig(**kwargs)))
+
+
+class _KeyframeFilter:
+    """keep(stamp_ns, pose, index) for `posed_scans`, with `retract` for a cloud that turns out empty."""
+
+    def __init__(self, keyframer) -> None:
+        self.keyframer = keyframer
+
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool:
+        return self.keyframer.accept(stamp_ns, pose, index) is not None
+
+    def retract(self) -> None:
+        self.keyframer.retract()
 
 
 def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
@@ -339,6 +351,8 @@ def _collect_keyframes(
         kept = is_kf(stamp_ns, pose, index)
         timer.seconds["keyframes"] += time.perf_counter() - t0
         return kept
+
+    keep.retract = getattr(is_kf, "retract", lambda: None)  # type: ignore[attr-defined]
 
     try:
         scans = _named_pose_errors(stages.posed_scans(the_log, keep), path, cloud_topic)

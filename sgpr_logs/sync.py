@@ -563,10 +563,11 @@ class _Placer:
         if self.keep is not None and not self.keep(int(head.stamp_ns), pose, int(head.index)):
             return
         scan = decode()
-        if scan is None:
-            return
-        if scan.num_points == 0:
-            self.skipped_empty += 1
+        if scan is None or scan.num_points == 0:
+            self.skipped_empty += scan is not None
+            retract = getattr(self.keep, "retract", None)
+            if retract is not None:  # kept on its pose, but there is nothing to keep
+                retract()
             return
         extras = {"fixed_frame": pose_src.fixed_frame}  # type: ignore[union-attr]
         if gt_src is not None:
@@ -602,7 +603,8 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
 
     `keep(stamp_ns, pose, index)`, when given, is asked for every placed cloud in order before its
     points are decoded; only the clouds it keeps are decoded and yielded (keyframing this way
-    skips decoding the others).
+    skips decoding the others). A kept cloud that decodes empty or not at all is handed back
+    through `keep.retract()` when `keep` has one (a keyframer takes the keyframe back).
 
     The log is read once: clouds wait, undecoded, until the pose streams have samples past their
     stamp (at most PENDING_CLOUDS of them, over at most PENDING_SECONDS). A log whose clouds must

@@ -344,3 +344,40 @@ def test_the_first_cloud_decoded_failing_is_an_error_even_after_clouds_without_a
     path = write_log(tmp_path / "nox.mcap", "mcap", msgs)
     with open_log(path) as log, pytest.raises(MessageDecodeError):
         list(posed_scans(log))
+
+
+def test_a_kept_cloud_that_decodes_empty_gives_its_keyframe_back(tmp_path):
+    from reader_log_fixtures import PC2, xyz_label_cloud
+
+    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+
+    msgs = []
+    for m in sim_messages(n_scans=6):
+        if m.topic == "/lidar/points" and m.msg.header.stamp.nanosec // 100_000_000 % 10 == 2:
+            stamp = m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
+            nan = np.full((200, 3), np.nan, np.float32)  # width 200, every row non-finite
+            m = Msg(
+                m.topic, PC2, m.log_time_ns, xyz_label_cloud(stamp, "lidar", nan, np.zeros(200, np.uint32))
+            )
+        msgs.append(m)
+    path = write_log(tmp_path / "nan.mcap", "mcap", msgs)
+
+    def keyframes(decode_first: bool) -> list[int]:
+        kf = Keyframer(KeyframeConfig(distance_m=None, time_s=0.15))  # every other scan
+        with open_log(path) as log:
+            if decode_first:  # the old way: decode every cloud, then keyframe the non-empty ones
+                return [
+                    ps.scan.index
+                    for ps in posed_scans(log)
+                    if kf.accept(ps.scan.stamp_ns, ps.pose, ps.scan.index)
+                ]
+
+            def keep(stamp_ns, pose, index):
+                return kf.accept(stamp_ns, pose, index) is not None
+
+            keep.retract = kf.retract
+            out = [ps.scan.index for ps in posed_scans(log, keep)]
+            assert kf.count == len(out)
+            return out
+
+    assert keyframes(True) == keyframes(False) == [0, 3, 5]  # scan 2 is all NaN

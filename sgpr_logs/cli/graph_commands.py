@@ -109,6 +109,8 @@ def graphs(
         placed += 1
         return keyframer.accept(stamp_ns, pose, index) is not None
 
+    keep.retract = keyframer.retract  # type: ignore[attr-defined]  # a kept cloud that decodes empty
+
     result = write_keyframe_graphs(
         posed_scans(opened, keep),
         folder,

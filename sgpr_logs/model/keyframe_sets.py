@@ -127,7 +127,10 @@ def keyframe_set_from_log(
     stamps, positions, graphs = [], [], []
     try:
         # Keyframing before decoding: the clouds between keyframes are never decoded.
-        keep = lambda stamp_ns, pose, index: keyframer.accept(stamp_ns, pose, index) is not None  # noqa: E731
+        def keep(stamp_ns: int, pose: np.ndarray, index: int) -> bool:
+            return keyframer.accept(stamp_ns, pose, index) is not None
+
+        keep.retract = keyframer.retract  # type: ignore[attr-defined]  # a kept cloud that decodes empty
         for ps in posed_scans(the_log, keep):
             if ps.gt_pose is None:
                 raise PoseError(
