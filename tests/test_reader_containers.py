@@ -413,6 +413,34 @@ def test_adjacent_ros1_chunks_share_one_map_and_one_batch(tmp_path, monkeypatch)
     assert [(c.id, t, bytes(d)) for b in batches for c, t, d in b] == expected
 
 
+def test_ros1_maps_are_the_file_bytes_however_their_pages_are_faulted_in(tmp_path, monkeypatch):
+    """madvise(MADV_POPULATE_READ) off the GIL, MAP_POPULATE where libc has no madvise, and a
+    kernel refusing the advice (EINVAL: MAP_POPULATE from then on) all map the same bytes."""
+    import ctypes
+    import errno
+
+    from sgpr_logs.reader import ros1_linear
+
+    path = tmp_path / "bytes.bin"
+    data = np.random.default_rng(3).integers(0, 256, 3 << 20, dtype=np.uint8).tobytes()
+    path.write_bytes(data)
+    start, size = 70_001, (2 << 20) + 5
+
+    def refused(addr, length, advice):
+        ctypes.set_errno(errno.EINVAL)
+        return -1
+
+    for madvise in (None, False, refused):
+        monkeypatch.setattr(ros1_linear, "_madvise", madvise)
+        with path.open("rb") as fh:
+            view = ros1_linear._chunk_bytes(fh, start, size)
+        assert isinstance(view.obj, ros1_linear.mmap.mmap) and bytes(view) == data[start : start + size]
+        if madvise is None and ros1_linear.sys.platform.startswith("linux"):
+            assert ros1_linear._madvise  # libc's madvise was found and used
+        if madvise is refused:
+            assert ros1_linear._madvise is False
+
+
 def test_ros1_type_store_is_built_once_and_checked_like_rosbags(tmp_path):
     """A bag opened again reuses its parsed definitions; a connection whose md5sum does not match
     its definition fails to open as it does in rosbags' own AnyReader."""
