@@ -233,6 +233,7 @@ def indexed_batches(fh: BinaryIO, reader, connections: list) -> Iterator[list[In
     windows = _windows(reader, connections, identity, os.fstat(fh.fileno()).st_size)
     current, buf = None, memoryview(b"")
     window, wbuf = None, memoryview(b"")
+    recent: dict[tuple[int, int] | None, memoryview] = {}
     batch: list[IndexedMessage] = []
     u32 = _U32.unpack_from
     try:
@@ -245,7 +246,11 @@ def indexed_batches(fh: BinaryIO, reader, connections: list) -> Iterator[list[In
                     batch = []
                 if where is not None:
                     if where != window:
-                        window, wbuf = where, _chunk_bytes(fh, *where)
+                        # The window before stays mapped: messages a little out of time order
+                        # step back across a window edge without mapping it again.
+                        wbuf = recent[where] if where in recent else _chunk_bytes(fh, *where)
+                        recent = {window: recent[window], where: wbuf} if window in recent else {where: wbuf}
+                        window = where
                     offset = chunk.datapos - where[0]
                     buf = wbuf[offset : offset + chunk.datasize]
                 elif chunk.decompressor is identity:
