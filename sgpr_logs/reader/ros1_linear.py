@@ -4,9 +4,10 @@ rosbags needs the index at the end of the file; a bag cut short has none. Its re
 (connections, chunks of messages) still parse one after another, so this reader yields every
 message before the damage and warns once where it stopped, as `rosbag reindex` would recover.
 
-For an indexed bag, `indexed_messages` follows rosbags' index in rosbags' order but maps
-uncompressed chunks and yields each message as a view of the map: rosbags copies every chunk and
-then every message out of it, which costs more than decoding a LiDAR cloud.
+For an indexed bag, `indexed_batches` follows rosbags' index in rosbags' order but maps
+uncompressed chunks (adjacent ones together) and yields each message as a view of the map, a
+batch per map: rosbags copies every chunk and then every message out of it, which costs more than
+decoding a LiDAR cloud.
 """
 
 from __future__ import annotations
