@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -419,7 +420,7 @@ def test_ros1_maps_are_the_file_bytes_however_their_pages_are_faulted_in(tmp_pat
     import ctypes
     import errno
 
-    from sgpr_logs.reader import ros1_linear
+    from sgpr_logs.reader import file_maps, ros1_linear
 
     path = tmp_path / "bytes.bin"
     data = np.random.default_rng(3).integers(0, 256, 3 << 20, dtype=np.uint8).tobytes()
@@ -431,14 +432,14 @@ def test_ros1_maps_are_the_file_bytes_however_their_pages_are_faulted_in(tmp_pat
         return -1
 
     for madvise in (None, False, refused):
-        monkeypatch.setattr(ros1_linear, "_madvise", madvise)
+        monkeypatch.setattr(file_maps, "_madvise", madvise)
         with path.open("rb") as fh:
             view = ros1_linear._chunk_bytes(fh, start, size)
         assert isinstance(view.obj, ros1_linear.mmap.mmap) and bytes(view) == data[start : start + size]
-        if madvise is None and ros1_linear.sys.platform.startswith("linux"):
-            assert ros1_linear._madvise  # libc's madvise was found and used
+        if madvise is None and sys.platform.startswith("linux"):
+            assert file_maps._madvise  # libc's madvise was found and used
         if madvise is refused:
-            assert ros1_linear._madvise is False
+            assert file_maps._madvise is False
 
 
 def test_ros1_type_store_is_built_once_and_checked_like_rosbags(tmp_path):

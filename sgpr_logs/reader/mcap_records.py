@@ -23,6 +23,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import BinaryIO
 
+from sgpr_logs.reader.file_maps import populated_map
+
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = (
     0x01,
@@ -41,7 +43,6 @@ _CHUNK = struct.Struct("<QQQI")
 MAP_MIN = 1 << 20  # records at least this large are mapped rather than read
 # Map and fault the pages in at once (in the read-ahead thread), so the decoder never page-faults.
 # Where the platform has no POSIX mmap flags (Windows), records are read instead.
-_MAP_FLAGS = getattr(mmap, "MAP_SHARED", 0) | getattr(mmap, "MAP_POPULATE", 0)
 _CAN_MAP = hasattr(mmap, "MAP_SHARED") and hasattr(mmap, "PROT_READ")
 
 
@@ -176,7 +177,7 @@ def _mapped(fh: BinaryIO, start: int, length: int) -> memoryview | None:
         return None
     base = start - start % mmap.ALLOCATIONGRANULARITY
     try:
-        m = mmap.mmap(fh.fileno(), start + length - base, flags=_MAP_FLAGS, prot=mmap.PROT_READ, offset=base)
+        m = populated_map(fh, base, start + length - base)
     except (OSError, ValueError, io.UnsupportedOperation):
         return None
     fh.seek(start + length)

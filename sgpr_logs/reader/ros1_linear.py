@@ -14,22 +14,19 @@ from __future__ import annotations
 
 import bz2
 import contextlib
-import errno
 import heapq
 import io
 import logging
 import mmap
 import os
 import struct
-import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-import numpy as np
-
 from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import ROS1_MAGIC, RawMessage, TopicInfo, normalize_msgtype
+from sgpr_logs.reader.file_maps import populated_map
 
 log = logging.getLogger(__name__)
 
@@ -42,10 +39,7 @@ MAP_MIN = 1 << 20  # chunks at least this large are mapped rather than read
 MAP_WINDOW = 16 << 20  # adjacent chunks are mapped together up to this many bytes
 WINDOW_GAP = 1 << 16  # "adjacent": at most this many bytes (index records) between them
 # Map and fault the pages in at once (in the read-ahead thread), so the decoder never page-faults.
-_MAP_FLAGS = getattr(mmap, "MAP_SHARED", 0) | getattr(mmap, "MAP_POPULATE", 0)
 _CAN_MAP = hasattr(mmap, "MAP_SHARED") and hasattr(mmap, "PROT_READ")
-_MADV_POPULATE_READ = 22  # Linux 5.14+
-_madvise = None  # libc's madvise once looked up; False where there is none (or the kernel lacks the advice)
 
 
 class BagDamageError(Exception):
@@ -129,49 +123,13 @@ def _decompress(header: dict[str, memoryview], data: memoryview) -> memoryview:
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
-def _libc_madvise():
-    global _madvise
-    if _madvise is None:
-        _madvise = False
-        if sys.platform.startswith("linux"):
-            try:
-                import ctypes
-
-                fn = ctypes.CDLL(None, use_errno=True).madvise
-            except (OSError, AttributeError):
-                return _madvise
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-            fn.restype = ctypes.c_int
-            _madvise = fn
-    return _madvise
-
-
-def _populated_map(fh: BinaryIO, base: int, length: int) -> mmap.mmap:
-    """A read-only map of the file with its pages faulted in by the calling (read-ahead) thread.
-    mmap's MAP_POPULATE holds the GIL while the kernel maps every page (about 0.3 ms for 16 MB),
-    which stalls the decoding thread; madvise(MADV_POPULATE_READ) called through ctypes does the
-    same work with the GIL released. MAP_POPULATE where that advice is not available."""
-    madvise = _libc_madvise()
-    if not madvise:
-        return mmap.mmap(fh.fileno(), length, flags=_MAP_FLAGS, prot=mmap.PROT_READ, offset=base)
-    m = mmap.mmap(fh.fileno(), length, flags=mmap.MAP_SHARED, prot=mmap.PROT_READ, offset=base)
-    if madvise(np.frombuffer(m, np.uint8).ctypes.data, length, _MADV_POPULATE_READ) != 0:
-        import ctypes
-
-        if ctypes.get_errno() == errno.EINVAL:  # a kernel before 5.14: MAP_POPULATE from now on
-            global _madvise
-            _madvise = False
-        # this map's pages fault in as they are read
-    return m
-
-
 def _chunk_bytes(fh: BinaryIO, start: int, size: int) -> memoryview:
     """Bytes [start, start + size) of the file: a read-only map when large (the map lives as long
     as a view of it does), else read; ValueError when the file ends before them."""
     if size >= MAP_MIN and _CAN_MAP:
         base = start - start % mmap.ALLOCATIONGRANULARITY
         try:
-            m = _populated_map(fh, base, start + size - base)
+            m = populated_map(fh, base, start + size - base)
         except (OSError, ValueError, io.UnsupportedOperation):
             pass  # past the end of the file (read below says so), or a file that cannot be mapped
         else:
