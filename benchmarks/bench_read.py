@@ -16,7 +16,7 @@ MCAP uncompressed, MCAP zstd (4 MB chunks) and a ROS 1 bag, then for each prints
 Each figure is the best of 5 interleaved runs; a first untimed decode warms the page cache and the
 per-process type-store cache. The machine may be shared: compare ratios within one run.
 
-    python benchmarks/bench_read.py [--scans 50] [--keep DIR]
+    python benchmarks/bench_read.py [--scans 150] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -188,7 +188,7 @@ def timed_decode(path: Path) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scans", type=int, default=50)
+    ap.add_argument("--scans", type=int, default=150, help="scans in each log (150: the README figures)")
     ap.add_argument("--keep", type=Path, default=None, help="write the logs here and keep them")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
