@@ -321,7 +321,7 @@ def _collect_keyframes(
     # Graphs are built by `workers` processes while this one reads; results are taken in keyframe
     # order, and at most `max_inflight` clouds wait at any time.
     pool, submit = _graph_pool(graph_of, cfg.workers)
-    max_inflight = 2 * cfg.workers
+    max_inflight = INFLIGHT_PER_WORKER * cfg.workers
     inflight: deque = deque()
 
     def collect(limit: int) -> None:
@@ -409,6 +409,9 @@ def _timed_graph(graph_of, xyz: np.ndarray, labels: np.ndarray) -> tuple[Any, fl
     return graph, time.perf_counter() - t0
 
 
+# Clouds handed to each graph worker ahead of the results taken back: room for the reader to run
+# on while the workers catch up (each holds its xyz and labels, about 2 MB at 120k points).
+INFLIGHT_PER_WORKER = 2
 _worker_graph_of: Callable | None = None  # the builder, in a graph worker process
 GRAPH_WORKER_NICENESS = 5
 
