@@ -512,17 +512,6 @@ class _PoseInputs:
         return all(tf.edges[c].static or tf.edges[c].end_ns >= stamp_ns for c in links)
 
 
-def pose_sources(log_) -> tuple[_PoseSource, _PoseSource | None]:
-    """The pose and ground-truth sources of a log, from one pass over its pose and TF topics."""
-    inputs = _PoseInputs(log_)
-    for s in log_.pose_samples(inputs.topics) if inputs.topics else ():
-        inputs.add(s)
-    inputs.finish()
-    pose = inputs.pose_source(log_.cloud_frame() or "", final=True)
-    assert pose is not None
-    return pose, inputs.gt_source(final=True)
-
-
 # Clouds held, undecoded, while their pose samples are still to come: at most this many, spanning
 # at most this long (each holds its message, a few MB, alive).
 PENDING_CLOUDS = 50

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,6 +128,13 @@ class Log:
 
     def pose_samples(self, topics: Iterable[str]) -> Iterator[PoseSample]:
         """Pose samples of pose / TF topics, stamped by the configured stamp source."""
+        samples_of = self._pose_sampler()
+        for raw in self.container.messages(topics):
+            yield from samples_of(raw, self.container.decode(raw))
+
+    def _pose_sampler(self) -> Callable[[RawMessage, object], Iterator[PoseSample]]:
+        """(raw, decoded message) -> its pose samples, stamped by the configured stamp source;
+        a topic with zero header stamps is warned about once per stream."""
         use_log = self.options.stamp_source == "log"
         types = self.topics()
         warned: set[str] = set()
@@ -137,10 +144,11 @@ class Log:
                 warned.add(topic)
                 log.warning("%s: %s has zero header stamps; using log time", self.path, topic)
 
-        for raw in self.container.messages(topics):
+        def samples_of(raw: RawMessage, msg) -> Iterator[PoseSample]:
             msgtype = raw.msgtype or types[raw.topic].msgtype
-            msg = self.container.decode(raw)
-            yield from pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log, zero_stamp)
+            return pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log, zero_stamp)
+
+        return samples_of
 
     def _stamp(self, msg, raw: RawMessage) -> int:
         if self.options.stamp_source == "log":
@@ -176,15 +184,7 @@ class Log:
         if roles.label_topic:
             raise SgprError("a label topic needs scans(), not this stream", topic=roles.label_topic)
         cloud_topic = roles.cloud_topic
-        use_log = self.options.stamp_source == "log"
-        types = self.topics()
-        warned: set[str] = set()
-
-        def zero_stamp(topic: str) -> None:
-            if topic not in warned:
-                warned.add(topic)
-                log.warning("%s: %s has zero header stamps; using log time", self.path, topic)
-
+        samples_of = self._pose_sampler()
         index = 0
         for raw in self.container.messages([cloud_topic, *pose_topics]):
             if raw.topic == cloud_topic:
@@ -194,13 +194,12 @@ class Log:
                     yield CloudMessage(raw, msg, index, self._stamp(msg, raw), frame, point_count(msg))
                 index += 1
                 continue
-            msgtype = raw.msgtype or types[raw.topic].msgtype
             try:
                 msg = self.container.decode(raw)
             except MessageDecodeError as exc:
                 log.warning("%s: %s message skipped: %s", self.path, raw.topic, exc.message)
                 continue
-            yield from pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log, zero_stamp)
+            yield from samples_of(raw, msg)
 
     def scan_of(self, cloud: CloudMessage) -> Scan | None:
         """The points of a cloud from `cloud_and_pose_stream` (None: undecodable, with a warning).
