@@ -29,6 +29,7 @@ from sgpr_logs.detector import eligible_mask
 from sgpr_logs.geometry_check import RelativePose, estimate_relative_pose, estimate_relative_poses
 from sgpr_logs.model import SGPRModel
 from sgpr_logs.model.keyframe_sets import KeyframeSet, load_keyframe_set, load_or_build
+from sgpr_logs.pipeline import geometry_options
 
 REPO = Path(__file__).resolve().parents[1]
 CACHE = REPO / "scratch" / "bench_geometry"
@@ -55,24 +56,14 @@ def shortlists(ks: KeyframeSet, cfg: DetectConfig, k: int, n_queries: int) -> Sh
     return out
 
 
-def _opts(cfg: DetectConfig) -> dict:
-    return dict(
-        mode=cfg.geometry_mode,
-        inlier_m=cfg.geometry_inlier_m,
-        iterations=cfg.geometry_iterations,
-        min_inliers=cfg.geometry_min_inliers,
-        min_inlier_ratio=cfg.geometry_min_inlier_ratio,
-        max_offset_m=cfg.geometry_max_offset_m,
-    )
-
-
 def per_pair(ks: KeyframeSet, lists: Shortlists, cfg: DetectConfig) -> list[list[RelativePose]]:
     """The path `detect` took before: one check per pair, one quaternion per posed row."""
     out = []
     for q, ms in lists:
         rs = []
+        opts = geometry_options(cfg)
         for m in ms:
-            r = estimate_relative_pose(ks.graphs[q], ks.graphs[m], seed=(cfg.seed, q, m), **_opts(cfg))
+            r = estimate_relative_pose(ks.graphs[q], ks.graphs[m], seed=(cfg.seed, q, m), **opts)
             if np.isfinite(r.T_query_match).all():
                 Rotation.from_matrix(r.T_query_match[:3, :3]).as_quat()
             rs.append(r)
@@ -88,7 +79,7 @@ def batched(
     def one(item: tuple[int, list[int]]) -> list[RelativePose]:
         q, ms = item
         seeds = [(cfg.seed, q, m) for m in ms]
-        rs = estimate_relative_poses(ks.graphs[q], [ks.graphs[m] for m in ms], seeds, **_opts(cfg))
+        rs = estimate_relative_poses(ks.graphs[q], [ks.graphs[m] for m in ms], seeds, **geometry_options(cfg))
         T = np.stack([r.T_query_match for r in rs])
         posed = np.isfinite(T).all(axis=(1, 2))
         if posed.any():

@@ -602,20 +602,23 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
     return ok, pose, inliers, residual
 
 
+def geometry_options(cfg: DetectConfig) -> dict[str, Any]:
+    """The geometric check's keyword options from a config (`geometry_check.estimate_relative_pose(s)`)."""
+    return {
+        "mode": cfg.geometry_mode,
+        "inlier_m": cfg.geometry_inlier_m,
+        "iterations": cfg.geometry_iterations,
+        "min_inliers": cfg.geometry_min_inliers,
+        "min_inlier_ratio": cfg.geometry_min_inlier_ratio,
+        "max_offset_m": cfg.geometry_max_offset_m,
+    }
+
+
 def _verify_one(q: int, ms: list[int], graphs: list, cfg: DetectConfig) -> list:
     from sgpr_logs.geometry_check import estimate_relative_poses
 
-    return estimate_relative_poses(
-        graphs[q],
-        [graphs[m] for m in ms],
-        [(cfg.seed, q, m) for m in ms],
-        mode=cfg.geometry_mode,
-        inlier_m=cfg.geometry_inlier_m,
-        iterations=cfg.geometry_iterations,
-        min_inliers=cfg.geometry_min_inliers,
-        min_inlier_ratio=cfg.geometry_min_inlier_ratio,
-        max_offset_m=cfg.geometry_max_offset_m,
-    )
+    seeds = [(cfg.seed, q, m) for m in ms]
+    return estimate_relative_poses(graphs[q], [graphs[m] for m in ms], seeds, **geometry_options(cfg))
 
 
 _geometry_inputs: tuple[list, DetectConfig] | None = None  # in a forked geometry worker
