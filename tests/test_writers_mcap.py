@@ -79,6 +79,10 @@ def test_loops_mcap_reads_back(tmp_path) -> None:
         summary={"retrieval": {"f1_max": 0.8, "precision_at_f1_max": float("nan")}},
     )
     summary, msgs, meta = _read_all(p)
+    # Every schema passes the viewers' parser, every message validates (test_loops_mcap_schemas).
+    from test_loops_mcap_schemas import check_loops_mcap
+
+    assert check_loops_mcap(p)[TOPIC_CANDIDATES] == len(cand)
     # Every channel has a schema, every message is JSON.
     for ch in summary.channels.values():
         assert ch.schema_id != 0 and ch.schema_id in summary.schemas
@@ -106,7 +110,8 @@ def test_loops_mcap_reads_back(tmp_path) -> None:
             r.accepted,
         )
         assert m["score"] == r.score and m["frame_id"] == "odom"
-    assert got[1]["x"] is None and got[0]["inliers"] == 9
+    # Empty CSV fields are left out of the message (one JSON type per field, never null).
+    assert "x" not in got[1] and "inliers" not in got[1] and got[0]["inliers"] == 9 and got[0]["x"] == 1.0
     # Poses: one PosesInFrame with every keyframe, in the fixed frame.
     ((_, poses_msg, t0),) = by_topic[TOPIC_POSES]
     assert t0 == stamps[0] and poses_msg["frame_id"] == "odom" and len(poses_msg["poses"]) == len(stamps)
@@ -120,8 +125,8 @@ def test_loops_mcap_reads_back(tmp_path) -> None:
     loop = next(e for s in scenes for e in s["entities"] if e["id"] == "loop/8/1")
     assert loop["frame_id"] == "odom" and len(loop["lines"][0]["points"]) == 2 and loop["texts"]
     assert len(scenes[0]["entities"][0]["spheres"]) == 5
-    # The evaluation summary: NaN became null (valid JSON).
-    assert by_topic[TOPIC_EVALUATION][0][1]["retrieval"]["precision_at_f1_max"] is None
+    # The evaluation summary: NaN left out (valid JSON, no null).
+    assert by_topic[TOPIC_EVALUATION][0][1]["retrieval"] == {"f1_max": 0.8}
     # Messages are in time order; the run's configuration is a metadata record.
     times = [m.log_time for _, _, m in msgs]
     assert times == sorted(times)

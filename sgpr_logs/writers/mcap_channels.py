@@ -2,17 +2,19 @@
 
 Channels (all JSON-encoded, each with a JSON schema):
 - `/sgpr/loop_candidates` (`sgpr_logs.LoopCandidate`): one message per candidate row, at the
-  query keyframe's stamp; the same fields as loop_candidates.csv.
+  query keyframe's stamp; the fields of loop_candidates.csv (those empty there left out) and the
+  two keyframes' positions.
 - `/sgpr/keyframe_poses` (`foxglove.PosesInFrame`): every keyframe pose, one message at the first
   keyframe stamp so the whole route shows from the start of playback.
 - `/sgpr/scene` (`foxglove.SceneUpdate`): per keyframe its graph's nodes as spheres coloured by
   class (entity `graph`, replaced at each keyframe), and each accepted loop as a line with a label
   (entity `loop/<query>/<match>`, kept).
-- `/sgpr/evaluation` (`sgpr_logs.EvaluationSummary`): the evaluation summary, when there is one.
+- `/sgpr/evaluation` (`sgpr_logs.EvaluationSummary`): the evaluation summary, when there is one
+  (evaluation/summary.json less its nulls; the schema lists this run's fields).
 The run's configuration and versions are an MCAP metadata record named `sgpr-logs`.
 
-The Foxglove schemas below are written from the schema reference at docs.foxglove.dev
-(foxglove.PosesInFrame, foxglove.SceneUpdate and the types they use); enums are integers.
+The schemas are in the form Foxglove's and Lichtblick's parser accepts (see json_schemas.py): the
+foxglove.* ones are the official files, our own give every field one type.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from sgpr_logs.writers.atomic_files import atomic_write
+from sgpr_logs.writers.json_schemas import candidate_schema, foxglove_schema, schema_of, without_nulls
 
 TOPIC_CANDIDATES = "/sgpr/loop_candidates"
 TOPIC_POSES = "/sgpr/keyframe_poses"
@@ -52,156 +55,6 @@ CLASS_COLORS = np.array(
         [1.0, 0.0, 0.0],
     ]
 )
-
-_NUM = {"type": "number"}
-_INT = {"type": "integer"}
-_TIME = {"type": "object", "title": "time", "properties": {"sec": _INT, "nsec": _INT}}
-_DURATION = {"type": "object", "title": "duration", "properties": {"sec": _INT, "nsec": _INT}}
-_VEC3 = {"type": "object", "title": "foxglove.Vector3", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_POINT3 = {"type": "object", "title": "foxglove.Point3", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_QUAT = {
-    "type": "object",
-    "title": "foxglove.Quaternion",
-    "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM},
-}
-_POSE = {"type": "object", "title": "foxglove.Pose", "properties": {"position": _VEC3, "orientation": _QUAT}}
-_COLOR = {
-    "type": "object",
-    "title": "foxglove.Color",
-    "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM},
-}
-
-
-def _array(items: dict) -> dict:
-    return {"type": "array", "items": items}
-
-
-POSES_IN_FRAME_SCHEMA = {
-    "title": "foxglove.PosesInFrame",
-    "description": "An array of timestamped poses for an object or reference frame in 3D space",
-    "type": "object",
-    "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "poses": _array(_POSE)},
-}
-
-_SPHERE = {
-    "type": "object",
-    "title": "foxglove.SpherePrimitive",
-    "properties": {"pose": _POSE, "size": _VEC3, "color": _COLOR},
-}
-_LINE = {
-    "type": "object",
-    "title": "foxglove.LinePrimitive",
-    "properties": {
-        "type": {
-            "title": "foxglove.LineType",
-            "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST",
-            "oneOf": [
-                {"title": "LINE_STRIP", "const": 0},
-                {"title": "LINE_LOOP", "const": 1},
-                {"title": "LINE_LIST", "const": 2},
-            ],
-        },
-        "pose": _POSE,
-        "thickness": _NUM,
-        "scale_invariant": {"type": "boolean"},
-        "points": _array(_POINT3),
-        "color": _COLOR,
-        "colors": _array(_COLOR),
-        "indices": _array(_INT),
-    },
-}
-_TEXT = {
-    "type": "object",
-    "title": "foxglove.TextPrimitive",
-    "properties": {
-        "pose": _POSE,
-        "billboard": {"type": "boolean"},
-        "font_size": _NUM,
-        "scale_invariant": {"type": "boolean"},
-        "color": _COLOR,
-        "text": {"type": "string"},
-    },
-}
-_KEYVALUE = {
-    "type": "object",
-    "title": "foxglove.KeyValuePair",
-    "properties": {"key": {"type": "string"}, "value": {"type": "string"}},
-}
-_ENTITY = {
-    "type": "object",
-    "title": "foxglove.SceneEntity",
-    "properties": {
-        "timestamp": _TIME,
-        "frame_id": {"type": "string"},
-        "id": {"type": "string"},
-        "lifetime": _DURATION,
-        "frame_locked": {"type": "boolean"},
-        "metadata": _array(_KEYVALUE),
-        "arrows": _array({"type": "object"}),
-        "cubes": _array({"type": "object"}),
-        "spheres": _array(_SPHERE),
-        "cylinders": _array({"type": "object"}),
-        "lines": _array(_LINE),
-        "triangles": _array({"type": "object"}),
-        "texts": _array(_TEXT),
-        "models": _array({"type": "object"}),
-    },
-}
-_DELETION = {
-    "type": "object",
-    "title": "foxglove.SceneEntityDeletion",
-    "properties": {
-        "timestamp": _TIME,
-        "type": {
-            "title": "foxglove.SceneEntityDeletionType",
-            "description": "0 MATCHING_ID, 1 ALL",
-            "oneOf": [{"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}],
-        },
-        "id": {"type": "string"},
-    },
-}
-SCENE_UPDATE_SCHEMA = {
-    "title": "foxglove.SceneUpdate",
-    "description": "An update to the entities displayed in a 3D scene",
-    "type": "object",
-    "properties": {"deletions": _array(_DELETION), "entities": _array(_ENTITY)},
-}
-
-_NULLABLE_NUM = {"type": ["number", "null"]}
-CANDIDATE_SCHEMA = {
-    "title": "sgpr_logs.LoopCandidate",
-    "description": "A loop-closure candidate: the match keyframe for a query keyframe, its score and, when "
-    "estimated, the relative pose of the match in the query frame (p_query = T p_match)",
-    "type": "object",
-    "properties": {
-        "query_index": _INT,
-        "query_stamp_ns": _INT,
-        "match_index": _INT,
-        "match_stamp_ns": _INT,
-        "score": _NUM,
-        "accepted": {"type": "boolean"},
-        "rank": _INT,
-        "status": {"type": "string"},
-        "x": _NULLABLE_NUM,
-        "y": _NULLABLE_NUM,
-        "z": _NULLABLE_NUM,
-        "qx": _NULLABLE_NUM,
-        "qy": _NULLABLE_NUM,
-        "qz": _NULLABLE_NUM,
-        "qw": _NULLABLE_NUM,
-        "inliers": {"type": ["integer", "null"]},
-        "residual": _NULLABLE_NUM,
-        "frame_id": {"type": "string"},
-        "query_position": _POINT3,
-        "match_position": _POINT3,
-    },
-    "required": ["query_index", "query_stamp_ns", "match_index", "match_stamp_ns", "score", "accepted"],
-}
-EVALUATION_SCHEMA = {
-    "title": "sgpr_logs.EvaluationSummary",
-    "description": "Evaluation of the run against ground truth (see evaluation/summary.json)",
-    "type": "object",
-}
 
 
 def _time(stamp_ns: int) -> dict:
@@ -251,38 +104,26 @@ def _entity(stamp_ns: int, frame_id: str, eid: str, **prims: Any) -> dict:
     return e
 
 
-def _json_safe(obj: Any) -> Any:
-    """Plain JSON values: NaN / inf become null, numpy scalars plain numbers."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(float(obj)) else None
-    return obj if obj is None or isinstance(obj, str) else str(obj)
-
-
 def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), sort_keys=True, allow_nan=False).encode()
 
 
 def _candidate_message(row: dict, frame_id: str, poses: np.ndarray) -> dict:
-    msg = {}
-    for k, v in row.items():
-        if k in ("query_index", "match_index", "query_stamp_ns", "match_stamp_ns", "rank"):
+    """The schema's fields of one candidate row; an empty one (NaN, no estimate) is left out."""
+    msg: dict[str, Any] = {}
+    for k, spec in candidate_schema()["properties"].items():
+        v = row.get(k)
+        if v is None or (not isinstance(v, str) and pd.isna(v)):
+            continue
+        kind = spec["type"]
+        if kind == "integer":
             msg[k] = int(v)
-        elif k == "accepted":
+        elif kind == "boolean":
             msg[k] = bool(v)
-        elif k == "status":
+        elif kind == "string":
             msg[k] = str(v)
-        elif k == "inliers":
-            msg[k] = None if pd.isna(v) else int(v)
-        else:
-            msg[k] = _r(v, 9)
+        elif kind == "number" and math.isfinite(float(v)):
+            msg[k] = round(float(v), 9)
     q, m = int(row["query_index"]), int(row["match_index"])
     msg["frame_id"] = frame_id
     msg["query_position"] = dict(zip("xyz", (_r(c) for c in poses[q, :3, 3]), strict=True))
@@ -351,7 +192,7 @@ def iter_result_messages(
     summary: dict | None = None,
     sphere_m: float = 0.8,
 ) -> Iterator[tuple[int, str, bytes]]:
-    """(log_time_ns, topic, JSON payload) in time order."""
+    """(log_time_ns, topic, JSON payload) in time order; `summary` already without nulls."""
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     if len(stamps) == 0:
         return
@@ -372,21 +213,30 @@ def iter_result_messages(
                 entities.append(_loop_entity(int(stamp), frame_id, row, poses))
         yield int(stamp), TOPIC_SCENE, _dumps({"deletions": [], "entities": entities})
     if summary is not None:
-        yield int(stamps[-1]), TOPIC_EVALUATION, _dumps(_json_safe(summary))
+        yield int(stamps[-1]), TOPIC_EVALUATION, _dumps(summary)
 
 
-_SCHEMAS = {
-    TOPIC_CANDIDATES: ("sgpr_logs.LoopCandidate", CANDIDATE_SCHEMA),
-    TOPIC_POSES: ("foxglove.PosesInFrame", POSES_IN_FRAME_SCHEMA),
-    TOPIC_SCENE: ("foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA),
-    TOPIC_EVALUATION: ("sgpr_logs.EvaluationSummary", EVALUATION_SCHEMA),
-}
+def _schemas(summary: dict | None) -> dict[str, tuple[str, bytes]]:
+    """Topic: (schema name, schema bytes); the evaluation channel only with a summary."""
+    out = {
+        TOPIC_CANDIDATES: ("sgpr_logs.LoopCandidate", json.dumps(candidate_schema()).encode()),
+        TOPIC_POSES: ("foxglove.PosesInFrame", foxglove_schema("PosesInFrame")),
+        TOPIC_SCENE: ("foxglove.SceneUpdate", foxglove_schema("SceneUpdate")),
+    }
+    if summary is not None:
+        schema = {
+            "title": "sgpr_logs.EvaluationSummary",
+            "description": "Evaluation against ground truth: evaluation/summary.json less its nulls",
+            **schema_of(summary),
+        }
+        out[TOPIC_EVALUATION] = ("sgpr_logs.EvaluationSummary", json.dumps(schema).encode())
+    return out
 
 
-def _register_ours(writer) -> dict[str, int]:
+def _register_ours(writer, schemas: dict[str, tuple[str, bytes]]) -> dict[str, int]:
     ids = {}
-    for topic, (name, schema) in _SCHEMAS.items():
-        sid = writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+    for topic, (name, data) in schemas.items():
+        sid = writer.register_schema(name=name, encoding="jsonschema", data=data)
         ids[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
     return ids
 
@@ -394,6 +244,7 @@ def _register_ours(writer) -> dict[str, int]:
 def _write(
     stream: BinaryIO,
     messages: Iterator[tuple[int, str, bytes]],
+    schemas: dict[str, tuple[str, bytes]],
     metadata: dict[str, str],
     input_mcap: Path | None,
 ) -> None:
@@ -403,7 +254,7 @@ def _write(
 
     writer = Writer(stream)
     writer.start(profile="", library=f"sgpr-logs/{__version__}")
-    ours = _register_ours(writer)
+    ours = _register_ours(writer, schemas)
     seq = {topic: 0 for topic in ours}
 
     def tagged_ours():
@@ -470,6 +321,7 @@ def write_loops_mcap(
     input_mcap: str | Path | None = None,
 ) -> Path:
     """Write the channels (and, with `input_mcap`, every record of that log first) atomically."""
+    summary = None if summary is None else without_nulls(summary)
     messages = iter_result_messages(
         frame_id=frame_id,
         stamps_ns=stamps_ns,
@@ -482,6 +334,7 @@ def write_loops_mcap(
         _write(
             f,
             messages,
+            _schemas(summary),
             {k: str(v) for k, v in metadata.items()},
             None if input_mcap is None else Path(input_mcap),
         )
