@@ -297,3 +297,67 @@ def test_evaluation_channel_carries_the_summary_json(sample_run: Path) -> None:
         return v
 
     assert json.loads(msg.data) == drop_nulls(on_disk)
+
+
+def test_non_finite_nodes_and_values_never_become_nulls(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import numpy as np
+    from test_writers_mcap import G, _inputs
+
+    from sgpr_logs.writers.mcap_channels import write_loops_mcap
+
+    stamps, poses, graphs, cand = _inputs()
+    bad = graphs[4].centroids.astype(np.float64)
+    bad[1] = [np.inf, 0.0, 0.0]
+    bad[2] = [0.0, np.nan, 0.0]
+    bad[3] = [0.0, 0.0, 1e308]
+    graphs[4] = G(graphs[4].classes, bad)
+    cand.loc[0, "residual"] = np.inf
+    summary = {"retrieval": {"f1_max": np.float32(0.5), "average_precision": np.nan}, "n": np.int64(3)}
+    with caplog.at_level("WARNING"):
+        out = write_loops_mcap(
+            tmp_path / "loops.mcap",
+            frame_id="map",
+            stamps_ns=stamps,
+            poses=poses,
+            graphs=graphs,
+            candidates=cand,
+            metadata={},
+            summary=summary,
+        )
+    assert check_loops_mcap(out)[TOPIC_SCENE] == len(stamps)
+    assert "2 graph nodes with a non-finite position" in caplog.text  # 1e308 stays finite
+    with open(out, "rb") as f:
+        msgs = {(c.topic, m.log_time): json.loads(m.data) for _, c, m in make_reader(f).iter_messages()}
+    assert len(msgs[(TOPIC_SCENE, int(stamps[4]))]["entities"][0]["spheres"]) == 3
+    first = msgs[(TOPIC_CANDIDATES, int(stamps[8]))]
+    assert "residual" not in first and first["inliers"] == 9
+    assert msgs[(TOPIC_EVALUATION, int(stamps[-1]))] == {"retrieval": {"f1_max": 0.5}, "n": 3}
+
+
+def test_no_evaluation_channel_without_a_summary(tmp_path: Path) -> None:
+    from test_writers_mcap import _inputs
+
+    from sgpr_logs.writers.mcap_channels import write_loops_mcap
+
+    stamps, poses, graphs, cand = _inputs()
+    out = write_loops_mcap(
+        tmp_path / "loops.mcap",
+        frame_id="map",
+        stamps_ns=stamps,
+        poses=poses,
+        graphs=graphs,
+        candidates=cand,
+        metadata={},
+    )
+    assert set(check_loops_mcap(out)) == {TOPIC_POSES, TOPIC_SCENE, TOPIC_CANDIDATES}
+
+
+def test_every_candidate_column_is_a_loop_candidate_field() -> None:
+    from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS
+    from sgpr_logs.writers.json_schemas import candidate_schema
+
+    props = candidate_schema()["properties"]
+    assert set(CANDIDATE_COLUMNS) <= set(props)
+    assert all(isinstance(p.get("type"), str) for p in props.values())

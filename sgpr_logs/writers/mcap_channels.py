@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import logging
 import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -31,6 +32,8 @@ import pandas as pd
 
 from sgpr_logs.writers.atomic_files import atomic_write
 from sgpr_logs.writers.json_schemas import candidate_schema, foxglove_schema, schema_of, without_nulls
+
+log = logging.getLogger(__name__)
 
 TOPIC_CANDIDATES = "/sgpr/loop_candidates"
 TOPIC_POSES = "/sgpr/keyframe_poses"
@@ -131,11 +134,17 @@ def _candidate_message(row: dict, frame_id: str, poses: np.ndarray) -> dict:
     return msg
 
 
-def _graph_entity(stamp_ns: int, frame_id: str, pose: np.ndarray, graph: Any, sphere_m: float) -> dict:
+def _graph_entity(
+    stamp_ns: int, frame_id: str, pose: np.ndarray, graph: Any, sphere_m: float
+) -> tuple[dict, int]:
+    """The graph's nodes as spheres, and how many were left out for a non-finite position (the
+    schema's numbers cannot be null)."""
     classes = np.asarray(graph.classes, dtype=np.int64)
-    world = np.asarray(graph.centroids, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    with np.errstate(over="ignore", invalid="ignore"):
+        world = np.asarray(graph.centroids, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    finite = np.isfinite(world).all(axis=1)
     spheres = []
-    for c, p in zip(classes, world, strict=True):
+    for c, p in zip(classes[finite], world[finite], strict=True):
         r, g, b = CLASS_COLORS[int(c) % len(CLASS_COLORS)]
         spheres.append(
             {
@@ -147,7 +156,7 @@ def _graph_entity(stamp_ns: int, frame_id: str, pose: np.ndarray, graph: Any, sp
                 "color": {"r": r, "g": g, "b": b, "a": 0.9},
             }
         )
-    return _entity(stamp_ns, frame_id, "graph", spheres=spheres)
+    return _entity(stamp_ns, frame_id, "graph", spheres=spheres), int((~finite).sum())
 
 
 def _loop_entity(stamp_ns: int, frame_id: str, row: dict, poses: np.ndarray) -> dict:
@@ -205,13 +214,23 @@ def iter_result_messages(
     by_query: dict[int, list[dict]] = {}
     for row in rows:
         by_query.setdefault(int(row["query_index"]), []).append(row)
+    skipped = 0
     for i, stamp in enumerate(stamps):
-        entities = [_graph_entity(int(stamp), frame_id, poses[i], graphs[i], sphere_m)]
+        graph, n_bad = _graph_entity(int(stamp), frame_id, poses[i], graphs[i], sphere_m)
+        skipped += n_bad
+        entities = [graph]
         for row in by_query.get(i, []):
             yield int(stamp), TOPIC_CANDIDATES, _dumps(_candidate_message(row, frame_id, poses))
             if bool(row["accepted"]):
                 entities.append(_loop_entity(int(stamp), frame_id, row, poses))
         yield int(stamp), TOPIC_SCENE, _dumps({"deletions": [], "entities": entities})
+    if skipped:
+        log.warning(
+            "loops.mcap: %d graph nodes with a non-finite position left out of %s (check the clouds' "
+            "coordinates and the pose source)",
+            skipped,
+            TOPIC_SCENE,
+        )
     if summary is not None:
         yield int(stamps[-1]), TOPIC_EVALUATION, _dumps(summary)
 
