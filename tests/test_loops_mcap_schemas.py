@@ -10,6 +10,8 @@ have one of boolean, string (no `contentEncoding`), number, integer or object. A
 types, `"null"`, no type, an array of arrays, bare `{"type": "object"}`) makes the viewer reject the
 channel. Stricter than the viewer where the official schemas never go: an enum is a `oneOf` of
 integer consts each with a `title` (the viewer names the constant after it), and no `enum` keyword.
+parseChannel.ts beside it takes the schema record's name as the root type name and needs schema
+encoding `jsonschema` for message encoding `json`; the check also wants the schema's `title` to match.
 """
 
 from __future__ import annotations
