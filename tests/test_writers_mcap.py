@@ -110,6 +110,7 @@ def test_loops_mcap_reads_back(tmp_path) -> None:
             r.accepted,
         )
         assert m["score"] == r.score and m["frame_id"] == "odom"
+        assert m["query_stamp"]["sec"] * 1_000_000_000 + m["query_stamp"]["nsec"] == r.query_stamp_ns
     # Empty CSV fields are left out of the message (one JSON type per field, never null).
     assert "x" not in got[1] and "inliers" not in got[1] and got[0]["inliers"] == 9 and got[0]["x"] == 1.0
     # Poses: one PosesInFrame with every keyframe, in the fixed frame.

@@ -18,6 +18,17 @@ from typing import Any
 
 _INT = {"type": "integer"}
 _NUM = {"type": "number"}
+# The time shape of the official schemas: a JSON viewer reads integers as doubles, so a stamp in ns
+# (1.6e18) loses its last bits there; sec / nsec keep it exact.
+_TIME = {
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
+    "required": ["sec", "nsec"],
+}
 
 
 @cache
@@ -38,8 +49,10 @@ def candidate_schema() -> dict:
     props = {
         "query_index": _field(_INT, "keyframe index of the query (keyframes.csv `index`)"),
         "query_stamp_ns": _field(_INT, "stamp of the query keyframe, ns"),
+        "query_stamp": _field(_TIME, "the same stamp as sec / nsec (exact in a JSON viewer)"),
         "match_index": _field(_INT, "keyframe index of the match"),
         "match_stamp_ns": _field(_INT, "stamp of the match keyframe, ns"),
+        "match_stamp": _field(_TIME, "the same stamp as sec / nsec"),
         "score": _field(_NUM, "the pair's SG-PR score in [0, 1]"),
         "accepted": _field({"type": "boolean"}, "accepted as a loop closure"),
         **{k: _field(_NUM, f"{k}: {pose}") for k in ("x", "y", "z", "qx", "qy", "qz", "qw")},
@@ -60,8 +73,10 @@ def candidate_schema() -> dict:
         "required": [
             "query_index",
             "query_stamp_ns",
+            "query_stamp",
             "match_index",
             "match_stamp_ns",
+            "match_stamp",
             "score",
             "accepted",
             "rank",

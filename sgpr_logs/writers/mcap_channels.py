@@ -2,8 +2,8 @@
 
 Channels (all JSON-encoded, each with a JSON schema):
 - `/sgpr/loop_candidates` (`sgpr_logs.LoopCandidate`): one message per candidate row, at the
-  query keyframe's stamp; the fields of loop_candidates.csv (those empty there left out) and the
-  two keyframes' positions.
+  query keyframe's stamp; the fields of loop_candidates.csv (those empty there left out), and the
+  two keyframes' positions and stamps as {sec, nsec}.
 - `/sgpr/keyframe_poses` (`foxglove.PosesInFrame`): every keyframe pose, one message at the first
   keyframe stamp so the whole route shows from the start of playback.
 - `/sgpr/scene` (`foxglove.SceneUpdate`): per keyframe its graph's nodes as spheres coloured by
@@ -128,6 +128,8 @@ def _candidate_message(row: dict, frame_id: str, poses: np.ndarray) -> dict:
         elif kind == "number" and math.isfinite(float(v)):
             msg[k] = round(float(v), 9)
     q, m = int(row["query_index"]), int(row["match_index"])
+    msg["query_stamp"] = _time(row["query_stamp_ns"])
+    msg["match_stamp"] = _time(row["match_stamp_ns"])
     msg["frame_id"] = frame_id
     msg["query_position"] = dict(zip("xyz", (_r(c) for c in poses[q, :3, 3]), strict=True))
     msg["match_position"] = dict(zip("xyz", (_r(c) for c in poses[m, :3, 3]), strict=True))
