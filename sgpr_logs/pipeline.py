@@ -157,6 +157,7 @@ class Keyframes:
     graphs: list[Any] = field(default_factory=list)
     points: list[int] = field(default_factory=list)
     embeddings: list[np.ndarray] = field(default_factory=list)
+    gt_source: dict | None = None  # which ground truth, in which frame (ground_truth.describe_source)
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
@@ -364,6 +365,7 @@ def _collect_keyframes(
             if not kfs.stamps_ns and not inflight:
                 fixed_frame = str(ps.extras.get("fixed_frame") or _role(the_log, "fixed_frame") or "map")
             scan = ps.scan
+            kfs.gt_source = ps.extras.get("ground_truth", kfs.gt_source)
             if scan.labels is None:
                 raise LabelError(
                     "the clouds carry no per-point labels",
@@ -490,6 +492,8 @@ def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
     except PoseError as exc:
         if exc.topic:
             raise
+        if (exc.option or "").startswith("--gt-"):  # the ground truth's fault, not the clouds'
+            raise PoseError(exc.message, path=exc.path or path, option=exc.option) from None
         raise PoseError(
             f"its clouds cannot be placed: {exc.message}",
             path=exc.path or path,
@@ -809,6 +813,7 @@ def run_detection(
                 verified=verified_best,
             )
             evaluation = report.summary
+            evaluation["ground_truth"] = kfs.gt_source
 
     files: list[Path] = []
     if write:
@@ -842,6 +847,7 @@ def run_detection(
         "seconds": {k: round(v, 3) for k, v in timer.seconds.items()},
         "f1_max": None if evaluation is None else headline_f1(evaluation),
         "log_duration_s": float((stamps[-1] - stamps[0]) * 1e-9) if n else 0.0,
+        "ground_truth": kfs.gt_source,
     }
     if write:
         from sgpr_logs.writers.atomic_files import atomic_write
@@ -944,52 +950,22 @@ def detect(
 # -- evaluate an existing results folder ---------------------------------------------------------
 
 
-def _gt_at_keyframes(gt_file: Path, keyframes: pd.DataFrame) -> np.ndarray:
-    """Ground-truth poses at the keyframes from a TUM (by stamp, interpolated) or KITTI (by scan
-    index) file."""
-    from scipy.spatial.transform import Rotation, Slerp
-
-    from sgpr_logs.reader.pose_files import read_pose_file
-
-    table = read_pose_file(gt_file, option="--gt-file")
-    n = len(keyframes)
-    T = np.tile(np.eye(4), (n, 1, 1))
-    if table.stamps_ns is None:
-        idx = keyframes["scan_index"].to_numpy(int)
-        if idx.max(initial=-1) >= len(table.translations):
-            raise PoseError(
-                f"the KITTI file has {len(table.translations)} poses but keyframe scans reach "
-                f"index {idx.max()}",
-                path=gt_file,
-                option="--gt-file",
-            )
-        T[:, :3, :3] = Rotation.from_quat(table.quaternions[idx]).as_matrix()
-        T[:, :3, 3] = table.translations[idx]
-        return T
-    order = np.argsort(table.stamps_ns, kind="stable")
-    ts = table.stamps_ns[order].astype(np.int64)
-    stamps = keyframes["stamp_ns"].to_numpy(np.int64)
-    if len(ts) < 2 or stamps.min() < ts[0] - 100_000_000 or stamps.max() > ts[-1] + 100_000_000:
-        raise PoseError(
-            "the ground-truth file does not cover the keyframe stamps", path=gt_file, option="--gt-file"
-        )
-    t = np.clip(stamps, ts[0], ts[-1])
-    rel = (ts - ts[0]).astype(np.float64) * 1e-9
-    tq = (t - ts[0]).astype(np.float64) * 1e-9
-    for k in range(3):
-        T[:, k, 3] = np.interp(tq, rel, table.translations[order, k])
-    T[:, :3, :3] = Slerp(rel, Rotation.from_quat(table.quaternions[order]))(tq).as_matrix()
-    return T
-
-
 def evaluate_results(
-    results_dir: str | Path, gt_file: str | Path | None = None, model=None, write: bool = True
+    results_dir: str | Path,
+    gt_file: str | Path | None = None,
+    model=None,
+    write: bool = True,
+    *,
+    gt_frame: str | None = None,
+    log: str | Path | None = None,
 ) -> dict:
     """Re-evaluate a results folder (keyframes.csv, embeddings.npy, config.yaml) without detection.
 
-    Ground truth from `gt_file`, else the gt_* columns that detect wrote into keyframes.csv. The
+    Ground truth from `gt_file` (poses of `gt_frame`, taken to the LiDAR by the TF of `log`,
+    default the run's log), else the gt_* columns that detect wrote into keyframes.csv. The
     verified protocol uses the best verified match per keyframe that detect wrote there.
     """
+    from sgpr_logs import ground_truth
     from sgpr_logs.evaluation import PairAccumulator, Window, evaluate
     from sgpr_logs.writers.csv_tables import read_candidates
 
@@ -1004,10 +980,16 @@ def evaluate_results(
         )
     cfg = load_config(d / "config.yaml")
     keyframes = pd.read_csv(d / "keyframes.csv")
+    if gt_file is not None and gt_frame is None and str(gt_file) == str(cfg.read.get("gt_file")):
+        gt_frame = cfg.read.get("gt_frame")  # the run's own file: in the frame the run said
+    if gt_frame and gt_file is None:
+        raise ConfigError("--gt-frame names the frame of a --gt-file, and there is none", option="--gt-file")
     if gt_file is not None:
-        gt = _gt_at_keyframes(Path(gt_file), keyframes)
+        gt, gt_info = ground_truth.file_ground_truth(
+            Path(gt_file), keyframes, frame=gt_frame, results_dir=d, read=cfg.read, log=log
+        )
     elif "gt_x" in keyframes.columns:
-        gt = _pose_matrices(keyframes, "gt_")
+        gt, gt_info = _pose_matrices(keyframes, "gt_"), ground_truth.recorded_ground_truth(d)
     else:
         raise PoseError("no ground truth: the run had none", path=d, option="--gt-file")
     E = np.load(d / "embeddings.npy", allow_pickle=False)
@@ -1046,6 +1028,7 @@ def evaluate_results(
         cover_m=max(cfg.nms_radius_m, 1.0),
         verified=verified,
     )
+    report.summary["ground_truth"] = gt_info
     if write:
         report.write(d / "evaluation", cfg.threshold)
     return report.summary

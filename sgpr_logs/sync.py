@@ -301,6 +301,14 @@ class TfTree:
             return None
         return invert(T_c_t) @ T_c_s
 
+    def links(self, a: str, b: str) -> list[PoseTrack]:
+        """The TF edges on the chain between two connected frames (none when a == b)."""
+        if a == b:
+            return []
+        up_a, up_b = self.path_to_root(a), self.path_to_root(b)
+        common = next(f for f in up_b if f in set(up_a))
+        return [self.edges[c] for c in up_a[: up_a.index(common)] + up_b[: up_b.index(common)]]
+
     def chain_range(self, target: str, source: str) -> tuple[int, int] | None:
         """The stamps at which every dynamic link between the frames has samples."""
         links = [f for f in self.path_to_root(source) if f in self.edges]
@@ -322,6 +330,8 @@ class _PoseSource:
     tol_ns: int
     by_index: np.ndarray | None = None  # KITTI: (M, 4, 4) per scan index
     of_lidar: bool = False  # a pose file: the poses are the LiDAR's own, no extrinsic
+    file_frame: str = ""  # a pose file in this frame of the TF (--gt-frame): its poses @ extrinsic
+    frame_option: str = ""  # the option that names file_frame
 
     def __post_init__(self) -> None:
         self._warned: set[str] = set()
@@ -340,6 +350,16 @@ class _PoseSource:
             return np.eye(4)
         if body in self.tf.frames and frame in self.tf.frames and self.tf.connected(body, frame):
             return self.tf.transform(body, frame, stamp_ns, self.tol_ns)
+        if self.file_frame:  # declared by the user: no silent identity
+            known = ", ".join(sorted(self.tf.frames)) or "none"
+            where = (
+                "is not in the log's TF" if body not in self.tf.frames else f"has no TF chain to {frame!r}"
+            )
+            raise PoseError(
+                f"the frame {body!r} of the {self.name} {where} "
+                f"(frames: {known}; the cloud frame is {frame!r})",
+                option=self.frame_option,
+            )
         key = f"{body}->{frame}"
         if key not in self._warned:
             self._warned.add(key)
@@ -356,7 +376,10 @@ class _PoseSource:
         if self.by_index is not None:
             if scan.index >= self.by_index.shape[0]:
                 return None
-            return self.by_index[scan.index]
+            if not self.file_frame:
+                return self.by_index[scan.index]
+            T_frame_lidar = self._extrinsic(self.file_frame, scan.frame_id, scan.stamp_ns)
+            return None if T_frame_lidar is None else self.by_index[scan.index] @ T_frame_lidar
         if self.track is None:
             return self.tf.transform(self.fixed_frame, scan.frame_id, scan.stamp_ns, self.tol_ns)
         T_fixed_body = self.track.at(scan.stamp_ns, self.tol_ns)
@@ -399,15 +422,21 @@ class _TopicTrack:
             log.warning("%s: samples in several frames (%s -> %s); using all", self.topic, parents, children)
 
 
-def _file_source(path: str, name: str, tf: TfTree, tol_ns: int, option: str) -> _PoseSource:
+def _file_source(
+    path: str, name: str, tf: TfTree, tol_ns: int, option: str, frame: str | None = None
+) -> _PoseSource:
+    """A TUM / KITTI file's poses: of the LiDAR itself, or of `frame` (then times the extrinsic
+    frame -> cloud frame from the log's TF; a frame TF does not link is an error)."""
     from sgpr_logs.reader.pose_files import read_pose_file
 
     table = read_pose_file(path, option=option)
+    frame = (frame or "").lstrip("/")
+    where = dict(of_lidar=not frame, file_frame=frame, frame_option=option.replace("-file", "-frame"))
     if table.stamps_ns is None:
         mats = np.stack([_matrix(t, q) for t, q in zip(table.translations, table.quaternions, strict=True)])
-        return _PoseSource(name, "file", None, tf, tol_ns, by_index=mats)
-    track = PoseTrack("file", "", table.stamps_ns, table.translations, table.quaternions, source=str(path))
-    return _PoseSource(name, "file", track, tf, tol_ns, of_lidar=True)
+        return _PoseSource(name, "file", None, tf, tol_ns, by_index=mats, **where)
+    track = PoseTrack("file", frame, table.stamps_ns, table.translations, table.quaternions, source=str(path))
+    return _PoseSource(name, "file", track, tf, tol_ns, **where)
 
 
 class _PoseInputs:
@@ -436,8 +465,23 @@ class _PoseInputs:
         self._gt: _PoseSource | None = None
         if roles.pose_source == "file":
             self._pose = _file_source(roles.pose_file, "pose file", self.tf, self.tol_ns, "--pose-file")
+        gt_frame = getattr(log_.options, "gt_frame", None)
+        if gt_frame and roles.gt_source != "file":
+            raise PoseError(
+                f"--gt-frame {gt_frame} names the frame of a --gt-file, and there is none "
+                "(a ground-truth topic carries its own frames)",
+                path=log_.path,
+                option="--gt-file, or drop --gt-frame",
+            )
         if roles.gt_source == "file":
-            self._gt = _file_source(roles.gt_file, "gt file", self.tf, self.tol_ns, "--gt-file")
+            self._gt = _file_source(
+                roles.gt_file,
+                f"ground-truth file {roles.gt_file}",
+                self.tf,
+                self.tol_ns,
+                "--gt-file",
+                gt_frame,
+            )
 
     def add(self, s: PoseSample) -> None:
         track = self.tracks.get(s.topic)
@@ -498,18 +542,25 @@ class _PoseInputs:
         for t in self.tracks.values():
             if t.track is None or t.track.end_ns < stamp_ns:
                 return False
+        if (
+            self._gt is not None
+            and self._gt.file_frame
+            and not self._linked(self._gt.file_frame, frame, stamp_ns)
+        ):
+            return False
         if self.roles.pose_source != "topic":
             return self.roles.pose_source == "file"
         body = self.tracks[self.roles.pose_topic].track.child  # type: ignore[union-attr]
+        return self._linked(body, frame, stamp_ns)
+
+    def _linked(self, body: str, frame: str, stamp_ns: int) -> bool:
+        """TF links body and frame with samples past the stamp on every moving link."""
         if not body or not frame or body == frame:
             return True
         tf = self.tf
         if not (body in tf.frames and frame in tf.frames and tf.connected(body, frame)):
             return False
-        up_b, up_f = tf.path_to_root(body), tf.path_to_root(frame)
-        common = next(f for f in up_f if f in set(up_b))
-        links = up_b[: up_b.index(common)] + up_f[: up_f.index(common)]
-        return all(tf.edges[c].static or tf.edges[c].end_ns >= stamp_ns for c in links)
+        return all(e.static or e.end_ns >= stamp_ns for e in tf.links(body, frame))
 
 
 # Clouds held, undecoded, while their pose samples are still to come: at most this many, spanning
@@ -560,7 +611,10 @@ class _Placer:
             return
         extras = {"fixed_frame": pose_src.fixed_frame}  # type: ignore[union-attr]
         if gt_src is not None:
+            from sgpr_logs.ground_truth import describe_source
+
             extras["gt_frame"] = gt_src.fixed_frame
+            extras["ground_truth"] = describe_source(gt_src, head.frame_id)
         yield PosedScan(scan=scan, pose=pose, gt_pose=gt_pose, extras=extras)
 
     def finish(self) -> None:

@@ -11,6 +11,7 @@ from sgpr_logs.cli.app import app
 from sgpr_logs.reader.options import (
     CloudTopic,
     GtFile,
+    GtFrame,
     GtTopic,
     LabelField,
     LabelTopic,
@@ -98,6 +99,8 @@ def _summary_table(summary: dict, evaluation: dict | None):
             table.add_row("accepted true / false", f"{acc['true_positives']} / {acc['false_positives']}")
     else:
         table.add_row("F1-max", "no ground truth")
+    if summary.get("ground_truth"):
+        table.add_row("ground truth", summary["ground_truth"]["text"])
     if summary.get("output_dir"):
         table.add_row("results", summary["output_dir"])
     return table
@@ -237,6 +240,7 @@ def detect(
     gt_topic: GtTopic = None,
     pose_file: PoseFile = None,
     gt_file: GtFile = None,
+    gt_frame: GtFrame = None,
     stamp_source: StampSource = "header",
 ) -> None:
     """Find loop closures in a log: candidates, keyframes, loops.mcap, posegraph.g2o, evaluation."""
@@ -255,6 +259,7 @@ def detect(
         "gt_topic": gt_topic,
         "pose_file": None if pose_file is None else str(pose_file),
         "gt_file": None if gt_file is None else str(gt_file),
+        "gt_frame": gt_frame,
     }
     read = {k: v for k, v in read.items() if v is not None}
     if label_field != "label":
@@ -299,6 +304,13 @@ def detect(
 def evaluate(
     results_dir: Annotated[Path, typer.Argument(help="A results folder written by `sgpr-logs detect`.")],
     gt_file: GtFile = None,
+    gt_frame: GtFrame = None,
+    log: Annotated[
+        Optional[Path],  # noqa: UP045
+        typer.Option(
+            "--log", help="The run's log, whose TF gives --gt-frame's extrinsic (default: run.json's)."
+        ),
+    ] = None,
     weights: Annotated[
         Optional[Path],  # noqa: UP045
         typer.Option("--weights", help="Weights to rescore with (default: those of the run)."),
@@ -321,7 +333,7 @@ def evaluate(
         from sgpr_logs.model import SGPRModel
 
         model = SGPRModel.load(cfg.weights)
-    summary = evaluate_results(results_dir, gt_file, model=model)
+    summary = evaluate_results(results_dir, gt_file, model=model, gt_frame=gt_frame, log=log)
     table = Table(title=f"evaluation of {results_dir}", title_justify="left")
     for col in ("protocol", "F1-max", "precision", "recall", "threshold", "R@100%P", "AP", "positives"):
         table.add_column(col, justify="right")
@@ -340,4 +352,8 @@ def evaluate(
                 str(m["positives"]),
             )
     Console().print(table)
+    if summary.get("ground_truth"):
+        Console().print(
+            f"ground truth: {summary['ground_truth']['text']}", markup=False, highlight=False, soft_wrap=True
+        )
     Console(stderr=True).print(f"written: {results_dir / 'evaluation'}")

@@ -52,6 +52,7 @@ class ReadOptions:
     gt_topic: str | None = None
     pose_file: str | Path | None = None
     gt_file: str | Path | None = None
+    gt_frame: str | None = None  # the TF frame of gt_file's poses (default: the cloud frame)
     stamp_source: str = "header"  # "header": message header stamps; "log": the log's receive times
     pose_tolerance_s: float = 0.1  # a scan this far outside the pose range takes the end pose
     verify_crc: bool = False  # check MCAP chunk CRCs (finds flipped bits; costs about one more read)

@@ -67,7 +67,17 @@ PoseFile = Annotated[
 GtFile = Annotated[
     Optional[Path],  # noqa: UP045
     typer.Option(
-        "--gt-file", help="TUM or KITTI ground-truth pose file of the LiDAR.", rich_help_panel=_PANEL
+        "--gt-file",
+        help="TUM or KITTI ground-truth pose file (of the LiDAR, or of --gt-frame).",
+        rich_help_panel=_PANEL,
+    ),
+]
+GtFrame = Annotated[
+    Optional[str],  # noqa: UP045
+    typer.Option(
+        "--gt-frame",
+        help="TF frame of the --gt-file poses, e.g. base_link (default: the cloud frame, the LiDAR's).",
+        rich_help_panel=_PANEL,
     ),
 ]
 StampSource = Annotated[
@@ -89,6 +99,7 @@ def read_options(
     pose_file: Path | None = None,
     gt_file: Path | None = None,
     stamp_source: str = "header",
+    gt_frame: str | None = None,
 ) -> ReadOptions:
     """ReadOptions from the CLI values (a bad --stamp-source is a typer.BadParameter)."""
     if stamp_source not in STAMP_SOURCES:
@@ -102,4 +113,5 @@ def read_options(
         pose_file=pose_file,
         gt_file=gt_file,
         stamp_source=stamp_source,
+        gt_frame=gt_frame,
     )
