@@ -879,6 +879,7 @@ def _write_outputs(
     from sgpr_logs.writers.atomic_files import atomic_write
     from sgpr_logs.writers.csv_tables import write_candidates, write_keyframes
     from sgpr_logs.writers.g2o import write_g2o
+    from sgpr_logs.writers.trajectory import write_keyframe_trajectories
 
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
@@ -887,6 +888,7 @@ def _write_outputs(
     files.append(out_dir / "config.yaml")
     files.append(write_candidates(out_dir / "loop_candidates.csv", candidates))
     files.append(write_keyframes(out_dir / "keyframes.csv", keyframes))
+    files += write_keyframe_trajectories(out_dir, keyframes)  # keyframes.tum, keyframes_gt.tum
     with atomic_write(out_dir / "embeddings.npy", "wb") as f:
         np.save(f, E, allow_pickle=False)
     files.append(out_dir / "embeddings.npy")

@@ -71,7 +71,7 @@ def _rows(p: Path, option: str) -> tuple[list[int], list[list[str]]]:
     width = len(rows[0])
     if width not in (8, 12):
         raise PoseError(
-            f"line {numbers[0]} has {width} columns; a {noun} needs 8 on every line "
+            f"line {numbers[0]} has {width} columns; a {noun} needs 8 columns on every line "
             "(TUM: t x y z qx qy qz qw) or 12 (KITTI 3x4)",
             path=p,
             option=option,
