@@ -43,7 +43,12 @@ def test_sim_log_pose_and_gt_of_the_lidar(tmp_path, fmt):
         # Odometry sampled every 20 ms along a 20 m circle: linear interpolation is within 0.1 mm.
         np.testing.assert_allclose(ps.pose, _expected(ps.scan.stamp_ns, 0.01), atol=2e-4)
         np.testing.assert_allclose(ps.gt_pose, _expected(ps.scan.stamp_ns, 0.0), atol=2e-4)
+        gt = ps.extras.pop("ground_truth")
         assert ps.extras == {"fixed_frame": "odom", "gt_frame": "map"}
+        assert (
+            gt["text"]
+            == "topic /ground_truth/odom (map->base_link), extrinsic base_link->lidar from /tf_static"
+        )
         assert ps.scan.frame_id == "lidar"
         assert ps.scan.labels is not None and ps.scan.labels.shape == (200,)
     # The extrinsic matters: without it the pose would be off by the 1.8 m mount height.
