@@ -463,15 +463,27 @@ class _PoseInputs:
         self.topics = sorted(set(roles.tf_topics) | set(self.tracks))
         self._pose: _PoseSource | None = None
         self._gt: _PoseSource | None = None
-        if roles.pose_source == "file":
-            self._pose = _file_source(roles.pose_file, "pose file", self.tf, self.tol_ns, "--pose-file")
+        pose_frame = getattr(log_.options, "pose_frame", None)
         gt_frame = getattr(log_.options, "gt_frame", None)
-        if gt_frame and roles.gt_source != "file":
-            raise PoseError(
-                f"--gt-frame {gt_frame} names the frame of a --gt-file, and there is none "
-                "(a ground-truth topic carries its own frames)",
-                path=log_.path,
-                option="--gt-file, or drop --gt-frame",
+        for role, frame, source in (
+            ("pose", pose_frame, roles.pose_source),
+            ("gt", gt_frame, roles.gt_source),
+        ):
+            if frame and source != "file":
+                raise PoseError(
+                    f"--{role}-frame {frame} names the frame of a --{role}-file, and there is none "
+                    "(a pose topic carries its own frames)",
+                    path=log_.path,
+                    option=f"--{role}-file, or drop --{role}-frame",
+                )
+        if roles.pose_source == "file":
+            self._pose = _file_source(
+                roles.pose_file,
+                f"pose file {roles.pose_file}",
+                self.tf,
+                self.tol_ns,
+                "--pose-file",
+                pose_frame,
             )
         if roles.gt_source == "file":
             self._gt = _file_source(
@@ -542,12 +554,9 @@ class _PoseInputs:
         for t in self.tracks.values():
             if t.track is None or t.track.end_ns < stamp_ns:
                 return False
-        if (
-            self._gt is not None
-            and self._gt.file_frame
-            and not self._linked(self._gt.file_frame, frame, stamp_ns)
-        ):
-            return False
+        for src in (self._pose, self._gt):  # a pose / ground-truth file in another frame
+            if src is not None and src.file_frame and not self._linked(src.file_frame, frame, stamp_ns):
+                return False
         if self.roles.pose_source != "topic":
             return self.roles.pose_source == "file"
         body = self.tracks[self.roles.pose_topic].track.child  # type: ignore[union-attr]

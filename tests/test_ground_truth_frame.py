@@ -76,6 +76,27 @@ def test_a_kitti_file_with_gt_frame_is_taken_through_the_extrinsic(sim_log: Path
     assert info["format"] == "kitti" and "(KITTI) in base_link" in info["text"]
 
 
+def test_a_base_link_pose_file_with_pose_frame_equals_the_pose_topic(sim_log: Path, tmp_path: Path) -> None:
+    tum = _tum_of_topic(sim_log, "/odom", tmp_path / "odom_base.tum")
+    with open_log(sim_log) as log:
+        topic = np.stack([ps.pose for ps in posed_scans(log)])
+    with open_log(sim_log, ReadOptions(pose_file=tum, pose_frame="base_link")) as log:
+        framed = np.stack([ps.pose for ps in posed_scans(log)])
+    np.testing.assert_allclose(framed, topic, atol=1e-6)
+    with open_log(sim_log, ReadOptions(pose_frame="base_link")) as log, pytest.raises(PoseError) as err:
+        list(posed_scans(log))
+    assert "--pose-frame base_link names the frame of a --pose-file" in err.value.one_line()
+
+
+def test_gt_frame_is_a_config_key(tmp_path: Path) -> None:
+    from sgpr_logs.config import load_config
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("read:\n  gt_file: gt.txt\n  gt_frame: base_link\n")
+    assert load_config(cfg).read == {"gt_file": "gt.txt", "gt_frame": "base_link"}
+    assert ReadOptions(**load_config(cfg).read).gt_frame == "base_link"
+
+
 def test_a_frame_not_in_the_tf_is_a_one_line_error(sim_log: Path, tmp_path: Path) -> None:
     tum = _tum_of_topic(sim_log, "/ground_truth/odom", tmp_path / "gt_base.tum")
     with pytest.raises(PoseError) as err:

@@ -16,6 +16,7 @@ from sgpr_logs.reader.options import (
     LabelField,
     LabelTopic,
     PoseFile,
+    PoseFrame,
     PoseTopic,
     StampSource,
 )
@@ -241,6 +242,7 @@ def detect(
     pose_file: PoseFile = None,
     gt_file: GtFile = None,
     gt_frame: GtFrame = None,
+    pose_frame: PoseFrame = None,
     stamp_source: StampSource = "header",
 ) -> None:
     """Find loop closures in a log: candidates, keyframes, loops.mcap, posegraph.g2o, evaluation."""
@@ -250,7 +252,16 @@ def detect(
     from sgpr_logs.reader.options import read_options
 
     read_options(
-        cloud_topic, label_topic, label_field, pose_topic, gt_topic, pose_file, gt_file, stamp_source
+        cloud_topic,
+        label_topic,
+        label_field,
+        pose_topic,
+        gt_topic,
+        pose_file,
+        gt_file,
+        stamp_source,
+        gt_frame=gt_frame,
+        pose_frame=pose_frame,
     )
     read = {
         "cloud_topic": cloud_topic,
@@ -260,6 +271,7 @@ def detect(
         "pose_file": None if pose_file is None else str(pose_file),
         "gt_file": None if gt_file is None else str(gt_file),
         "gt_frame": gt_frame,
+        "pose_frame": pose_frame,
     }
     read = {k: v for k, v in read.items() if v is not None}
     if label_field != "label":

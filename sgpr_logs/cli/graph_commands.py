@@ -11,10 +11,12 @@ from sgpr_logs.cli.app import app
 from sgpr_logs.reader.options import (
     CloudTopic,
     GtFile,
+    GtFrame,
     GtTopic,
     LabelField,
     LabelTopic,
     PoseFile,
+    PoseFrame,
     PoseTopic,
     StampSource,
 )
@@ -78,6 +80,8 @@ def graphs(
     gt_topic: GtTopic = None,
     pose_file: PoseFile = None,
     gt_file: GtFile = None,
+    gt_frame: GtFrame = None,
+    pose_frame: PoseFrame = None,
     stamp_source: StampSource = "header",
 ) -> None:
     """Write one graph JSON per keyframe (named <keyframe>_<stamp_ns>.json) and index.csv."""
@@ -92,7 +96,16 @@ def graphs(
     if graph_format not in GRAPH_FORMATS:
         raise typer.BadParameter(f"must be one of {', '.join(GRAPH_FORMATS)}", param_hint="--format")
     opts = read_options(
-        cloud_topic, label_topic, label_field, pose_topic, gt_topic, pose_file, gt_file, stamp_source
+        cloud_topic,
+        label_topic,
+        label_field,
+        pose_topic,
+        gt_topic,
+        pose_file,
+        gt_file,
+        stamp_source,
+        gt_frame=gt_frame,
+        pose_frame=pose_frame,
     )
     spacing = {"distance_m": keyframe_distance, "angle_deg": keyframe_angle, "time_s": keyframe_time}
     keyframer = Keyframer(KeyframeConfig(**{k: v for k, v in spacing.items() if v is not None}))

@@ -11,10 +11,12 @@ from sgpr_logs.cli.app import app
 from sgpr_logs.reader.options import (
     CloudTopic,
     GtFile,
+    GtFrame,
     GtTopic,
     LabelField,
     LabelTopic,
     PoseFile,
+    PoseFrame,
     PoseTopic,
     StampSource,
 )
@@ -38,6 +40,8 @@ def info(
     gt_topic: GtTopic = None,
     pose_file: PoseFile = None,
     gt_file: GtFile = None,
+    gt_frame: GtFrame = None,
+    pose_frame: PoseFrame = None,
     stamp_source: StampSource = "header",
 ) -> None:
     """Show a log's container, duration, topics (type, count, rate), chosen roles and cloud fields."""
@@ -45,7 +49,16 @@ def info(
     from sgpr_logs.reader.options import read_options
 
     opts = read_options(
-        cloud_topic, label_topic, label_field, pose_topic, gt_topic, pose_file, gt_file, stamp_source
+        cloud_topic,
+        label_topic,
+        label_field,
+        pose_topic,
+        gt_topic,
+        pose_file,
+        gt_file,
+        stamp_source,
+        gt_frame=gt_frame,
+        pose_frame=pose_frame,
     )
     with open_log(log, opts, strict=False) as opened:
         print(opened.info().to_text())

@@ -51,6 +51,7 @@ class ReadOptions:
     pose_topic: str | None = None
     gt_topic: str | None = None
     pose_file: str | Path | None = None
+    pose_frame: str | None = None  # the TF frame of pose_file's poses (default: the cloud frame)
     gt_file: str | Path | None = None
     gt_frame: str | None = None  # the TF frame of gt_file's poses (default: the cloud frame)
     stamp_source: str = "header"  # "header": message header stamps; "log": the log's receive times

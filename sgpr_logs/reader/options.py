@@ -60,7 +60,7 @@ PoseFile = Annotated[
     Optional[Path],  # noqa: UP045
     typer.Option(
         "--pose-file",
-        help="TUM or KITTI pose file of the LiDAR, instead of a pose topic.",
+        help="TUM or KITTI pose file (of the LiDAR, or of --pose-frame), instead of a pose topic.",
         rich_help_panel=_PANEL,
     ),
 ]
@@ -69,6 +69,14 @@ GtFile = Annotated[
     typer.Option(
         "--gt-file",
         help="TUM or KITTI ground-truth pose file (of the LiDAR, or of --gt-frame).",
+        rich_help_panel=_PANEL,
+    ),
+]
+PoseFrame = Annotated[
+    Optional[str],  # noqa: UP045
+    typer.Option(
+        "--pose-frame",
+        help="TF frame of the --pose-file poses, e.g. base_link (default: the cloud frame, the LiDAR's).",
         rich_help_panel=_PANEL,
     ),
 ]
@@ -100,6 +108,7 @@ def read_options(
     gt_file: Path | None = None,
     stamp_source: str = "header",
     gt_frame: str | None = None,
+    pose_frame: str | None = None,
 ) -> ReadOptions:
     """ReadOptions from the CLI values (a bad --stamp-source is a typer.BadParameter)."""
     if stamp_source not in STAMP_SOURCES:
@@ -114,4 +123,5 @@ def read_options(
         gt_file=gt_file,
         stamp_source=stamp_source,
         gt_frame=gt_frame,
+        pose_frame=pose_frame,
     )
