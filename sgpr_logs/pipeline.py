@@ -492,7 +492,8 @@ def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
     except PoseError as exc:
         if exc.topic:
             raise
-        if (exc.option or "").startswith("--gt-"):  # the ground truth's fault, not the clouds'
+        if exc.option and exc.option.startswith(("--gt-", "--pose-file", "--pose-frame")):
+            # A pose or ground-truth file's fault (named with its line): not the clouds'.
             raise PoseError(exc.message, path=exc.path or path, option=exc.option) from None
         raise PoseError(
             f"its clouds cannot be placed: {exc.message}",
