@@ -160,7 +160,8 @@ def _kitti(p: Path, option: str, noun: str, numbers: list[int], a: np.ndarray) -
         k, n_bad = int(np.argmax(bad)), int(bad.sum())
         raise PoseError(
             f"line {numbers[k]}: the 3x3 block is not a rotation (det {det[k]:.6g}, max |R^T R - I| "
-            f"{ortho[k]:.3g}; tolerance {ROTATION_TOLERANCE:g}); {n_bad} such line{'s' * (n_bad != 1)} in the {noun}",
+            f"{ortho[k]:.3g}; tolerance {ROTATION_TOLERANCE:g}); "
+            f"{n_bad} such line{'s' * (n_bad != 1)} in the {noun}",
             path=p,
             option=option,
         )
