@@ -207,7 +207,8 @@ def test_a_pair_does_not_depend_on_its_batch() -> None:
         alone = estimate_relative_poses(query, [matches[k]], [seeds[k]])[0]
         for other in (reverse[k], alone):
             assert (other.ok, other.inliers) == (whole[k].ok, whole[k].inliers)
-            assert np.array_equal(other.T_query_match, whole[k].T_query_match, equal_nan=True)
+            # other batch shapes may take other BLAS kernels: equal up to rounding, never another pose
+            assert np.allclose(other.T_query_match, whole[k].T_query_match, rtol=0, atol=1e-9, equal_nan=True)
 
 
 def _two_point_ties(n_cases: int):
@@ -256,7 +257,7 @@ def test_memory_bound_splits_the_scoring_without_changing_results(monkeypatch) -
     monkeypatch.setattr(gc, "_MAX_SCORES", 1000)  # about one pair per pass
     for a, b in zip(whole, estimate_relative_poses(query, matches, seeds), strict=True):
         assert (a.ok, a.inliers) == (b.ok, b.inliers)
-        assert np.array_equal(a.T_query_match, b.T_query_match, equal_nan=True)
+        assert np.allclose(a.T_query_match, b.T_query_match, rtol=0, atol=1e-9, equal_nan=True)
 
 
 def test_batched_3d_mode_and_empty_batches() -> None:

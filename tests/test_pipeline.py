@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from close_outputs import assert_csv_close, assert_g2o_close, assert_results_close
 
 from sgpr_logs.config import DetectConfig
 from sgpr_logs.errors import LabelError, PoseError
@@ -230,8 +231,9 @@ def test_geometry_in_worker_processes_gives_the_same_outputs(
     one = run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, workers=1)
     run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
     assert one.summary["accepted"] > 0
-    for name in ("loop_candidates.csv", "keyframes.csv", "posegraph.g2o", "evaluation/summary.json"):
-        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    # Another process may run other BLAS kernels: the same rows and statuses, numbers within tolerance.
+    assert_results_close(a, b, ("loop_candidates.csv", "keyframes.csv", "evaluation/summary.json"))
+    assert_g2o_close(a / "posegraph.g2o", b / "posegraph.g2o")
     assert pipeline._geometry_inputs is None  # the workers' inputs never touch this process
 
 
@@ -245,7 +247,7 @@ def test_without_fork_workers_are_threads_with_the_same_outputs(
     run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, workers=2)
     monkeypatch.setattr(pipeline, "_can_fork", lambda: False)  # as on macOS or Windows
     run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
-    assert (a / "loop_candidates.csv").read_bytes() == (b / "loop_candidates.csv").read_bytes()
+    assert_results_close(a, b, ("loop_candidates.csv",))
 
 
 def test_all_queries_gives_each_query_its_best_match(log_path: Path) -> None:
@@ -385,5 +387,28 @@ def test_column_chunking_does_not_change_the_results(
     run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, top_k=2, block_size=64)
     monkeypatch.setattr(pipeline, "COL_BLOCK", 37)
     run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, top_k=2, block_size=64)
-    for name in ("loop_candidates.csv", "evaluation/summary.json", "evaluation/pr_curve.csv"):
-        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    # Other column blocks give BLAS other shapes, so a float32 score may differ in its last bit
+    # (seen on another x86 machine): the same candidates and statuses, scores within tolerance.
+    assert_results_close(a, b, ("loop_candidates.csv", "evaluation/summary.json", "evaluation/pr_curve.csv"))
+
+
+def test_result_comparison_tolerates_rounding_but_not_other_results(tmp_path: Path) -> None:
+    """The tolerant comparison the tests above use still catches another status or a real change."""
+    header = "query_index,score,status\n"
+    base = tmp_path / "a.csv"
+    base.write_text(header + "1,0.500000000,accepted\n")
+    cases = {
+        "1,0.500000060,accepted\n": True,  # a float32 last bit
+        "1,0.500000000,suppressed\n": False,
+        "2,0.500000000,accepted\n": False,
+        "1,0.510000000,accepted\n": False,
+    }
+    for row, same in cases.items():
+        other = tmp_path / "b.csv"
+        other.write_text(header + row)
+        try:
+            assert_csv_close(base, other)
+            agreed = True
+        except AssertionError:
+            agreed = False
+        assert agreed is same, row

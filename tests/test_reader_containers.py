@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import sys
 
 import numpy as np
 import pytest
@@ -416,7 +415,8 @@ def test_adjacent_ros1_chunks_share_one_map_and_one_batch(tmp_path, monkeypatch)
 
 def test_ros1_maps_are_the_file_bytes_however_their_pages_are_faulted_in(tmp_path, monkeypatch):
     """madvise(MADV_POPULATE_READ) off the GIL, MAP_POPULATE where libc has no madvise, and a
-    kernel refusing the advice (EINVAL: MAP_POPULATE from then on) all map the same bytes."""
+    kernel refusing the advice (EINVAL: MAP_POPULATE from then on) all map the same bytes. Each
+    path is forced, so this holds whatever this machine's libc and kernel support."""
     import ctypes
     import errno
 
@@ -426,20 +426,32 @@ def test_ros1_maps_are_the_file_bytes_however_their_pages_are_faulted_in(tmp_pat
     data = np.random.default_rng(3).integers(0, 256, 3 << 20, dtype=np.uint8).tobytes()
     path.write_bytes(data)
     start, size = 70_001, (2 << 20) + 5
+    advised = []
+
+    def accepted(addr, length, advice):
+        advised.append((length, advice))
+        return 0
 
     def refused(addr, length, advice):
+        advised.append((length, advice))
         ctypes.set_errno(errno.EINVAL)
         return -1
 
-    for madvise in (None, False, refused):
+    for madvise in (None, False, accepted, refused):
+        advised.clear()
         monkeypatch.setattr(file_maps, "_madvise", madvise)
         with path.open("rb") as fh:
             view = ros1_linear._chunk_bytes(fh, start, size)
         assert isinstance(view.obj, ros1_linear.mmap.mmap) and bytes(view) == data[start : start + size]
-        if madvise is None and sys.platform.startswith("linux"):
-            assert file_maps._madvise  # libc's madvise was found and used
+        if madvise is None:  # this machine's own answer, whichever it is: looked up once
+            assert file_maps._madvise is False or callable(file_maps._madvise)
+        if madvise is False:
+            assert advised == [] and file_maps._madvise is False
+        if madvise is accepted:
+            assert [a for _, a in advised] == [file_maps._MADV_POPULATE_READ]
+            assert file_maps._madvise is accepted  # kept for the next map
         if madvise is refused:
-            assert file_maps._madvise is False
+            assert len(advised) == 1 and file_maps._madvise is False  # MAP_POPULATE from now on
 
 
 def test_ros1_type_store_is_built_once_and_checked_like_rosbags(tmp_path):

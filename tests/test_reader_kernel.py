@@ -9,11 +9,9 @@ import numpy as np
 import pytest
 from reader_log_fixtures import cloud_msg
 
-import sgpr_logs.reader
 from sgpr_logs.reader import pointcloud2
+from sgpr_logs.reader import pointcloud2_kernel as kernel  # numba is required: no skip
 from sgpr_logs.reader.pointcloud2 import decode_pointcloud2
-
-kernel = pytest.importorskip("sgpr_logs.reader.pointcloud2_kernel")
 
 
 @pytest.fixture
@@ -147,15 +145,9 @@ def test_layouts_the_kernel_leaves_to_numpy(monkeypatch, calls):
     assert calls == []
 
 
-def test_numpy_path_without_numba(monkeypatch):
-    monkeypatch.setattr(pointcloud2, "_KERNEL", pointcloud2._UNSET)
-    monkeypatch.setitem(sys.modules, "sgpr_logs.reader.pointcloud2_kernel", None)  # import fails
-    monkeypatch.delattr(sgpr_logs.reader, "pointcloud2_kernel", raising=False)
-    cols = _columns(50, np.random.default_rng(6), np.uint32)
-    out = decode_pointcloud2(cloud_msg(1, "f", cols))
-    assert pointcloud2._KERNEL is None
-    keep = np.isfinite(cols["x"] + cols["y"] + cols["z"])
-    np.testing.assert_array_equal(out.labels, cols["label"][keep])
+def test_numba_is_required_and_its_kernel_is_used():
+    """numba is a dependency, not an option: the reader loads the kernel and never hides its absence."""
+    assert pointcloud2._kernel_module() is kernel
 
 
 def test_kernel_runs_without_a_writable_cache_directory(tmp_path):

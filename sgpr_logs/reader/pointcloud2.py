@@ -3,12 +3,11 @@
 One structured dtype (names, offsets, itemsize = point_step, byte order from is_bigendian)
 covers every datatype, padding and unaligned packing; no per-point Python work. The common layout
 (little-endian float32 x, y, z, an integer label) goes through one compiled pass instead
-(`pointcloud2_kernel`, numba) when numba is installed: the same outputs at a fraction of the cost.
+(`pointcloud2_kernel`, numba): the same outputs at a fraction of the cost.
 """
 
 from __future__ import annotations
 
-import logging
 import sys
 from dataclasses import dataclass
 
@@ -31,7 +30,7 @@ DATATYPE_NAMES: dict[int, str] = {
 DEFAULT_LABEL_FIELD = "label"
 BLOCK = 4096  # points per block: 128 KB of 32-byte points, within L2
 _UNSET = object()
-_KERNEL: object = _UNSET  # the pointcloud2_kernel module, None without numba; imported on first use
+_KERNEL: object = _UNSET  # the pointcloud2_kernel module, imported on first use (None: numpy, tests)
 
 
 @dataclass(frozen=True)
@@ -238,15 +237,13 @@ def _finite_rows(
 
 
 def _kernel_module():
-    """`pointcloud2_kernel`, or None where numba is missing; imported here, not with the reader,
-    so that commands which never decode a cloud (`sgpr-logs --help`) do not pay numba's import."""
+    """`pointcloud2_kernel` (numba is a required dependency); imported here, not with the reader,
+    so that commands which never decode a cloud (`sgpr-logs --help`) do not pay numba's import.
+    None only where a test forces the numpy path."""
     global _KERNEL
     if _KERNEL is _UNSET:
-        try:
-            from sgpr_logs.reader import pointcloud2_kernel
-        except ImportError as e:
-            logging.getLogger(__name__).info("numba unavailable (%s): PointCloud2 decoded with numpy", e)
-            pointcloud2_kernel = None
+        from sgpr_logs.reader import pointcloud2_kernel
+
         _KERNEL = pointcloud2_kernel
     return _KERNEL
 

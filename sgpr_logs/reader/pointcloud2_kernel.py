@@ -5,7 +5,8 @@ one uint32 per point from a label topic): each point is read once, its row kept 
 finite (the numpy path's test, in the same float32 arithmetic) and written compacted. numpy needs a
 pass per column plus the mask and the compaction, several times a memcpy of the points; this loop
 costs less than one. Imported on first decode, not with the reader, because numba's import is slow;
-the numpy path in `pointcloud2` covers every other layout and machines without numba.
+the numpy path in `pointcloud2` covers every other layout, and a kernel that fails to compile
+here (an LLVM or cache failure at the first call: a warning, then numpy).
 """
 
 from __future__ import annotations
