@@ -16,11 +16,11 @@ from pathlib import Path
 import pytest
 from reader_log_fixtures import sim_messages, write_log
 
-CHANGED = "rosbags {v} changed the private API sgpr-logs overrides ({what}); see tests/test_rosbags_internals.py"
+CHANGED = "rosbags {v} changed the private API sgpr-logs overrides ({what}); see {here}"
 
 
 def _fail(what: str) -> str:
-    return CHANGED.format(v=version("rosbags"), what=what)
+    return CHANGED.format(v=version("rosbags"), what=what, here="tests/test_dependency_internals.py")
 
 
 @pytest.fixture(scope="module")
@@ -88,9 +88,7 @@ def test_our_reader_reads_what_rosbags_own_reader_reads(bag: Path) -> None:
         with AnyReader([bag]) as plain:
             assert ours._reader.typestore.fielddefs == plain.typestore.fielddefs, _fail("type store")
             topics = sorted({c.topic for c in plain.connections})
-            want = [
-                (c.topic, t, bytes(d)) for c, t, d in plain.messages(connections=plain.connections)
-            ]
+            want = [(c.topic, t, bytes(d)) for c, t, d in plain.messages(connections=plain.connections)]
         got = [(m.topic, m.log_time_ns, bytes(m.data)) for m in ours.messages(topics)]
         assert got == want, _fail("messages differ from AnyReader.messages")
         clouds = [m for m in ours.messages(["/lidar/points"])]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from close_outputs import assert_json_close
 from reader_log_fixtures import sim_messages, write_log
 
 from sgpr_logs.errors import LabelError, PoseError, SgprError
@@ -71,14 +72,19 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
     cfg.write_text("threshold: 0.9\nnms_radius_m: 4.0\nread:\n  cloud_topic: /lidar/points\n")
     args = ["detect", str(sim_log), "--all-queries", "--time-window", "10", "--distance-window", "20"]
     args += ["--with-input", "--config", str(cfg), "--threshold", "0.4"]
-    args += ["--verify-top-k", "12", "--workers", "1"]
+    args += ["--verify-top-k", "12", "--workers", "1", "--json"]
     w = _weights()
     if w is not None:
         args += ["--weights", w]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert "keyframes" in res.output and "F1-max" in res.output
+    # The table on stderr; stdout holds the --json summary alone, so it can be piped.
+    assert "keyframes" in res.stderr and "F1-max" in res.stderr
+    piped = json.loads(res.stdout)
+    assert res.stdout.count("\n") == 1 and isinstance(piped, dict)
+    assert piped["keyframes"] > 0 and piped["evaluation"]["retrieval"]["f1_max"] == piped["f1_max"]
     out = sim_log.parent / "drive.sgpr"
+    assert piped["output_dir"] == str(out)
     assert sim_log.read_bytes() == before
     for name in (
         "loop_candidates.csv",
@@ -125,11 +131,12 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
     assert topics_in < topics_copy and "/sgpr/scene" in topics_copy
     # `evaluate` reruns the evaluation from the folder alone (ground truth from keyframes.csv).
     (out / "evaluation" / "summary.json").unlink()
-    res = CliRunner().invoke(app, ["evaluate", str(out)] + (["--weights", w] if w else []))
+    res = CliRunner().invoke(app, ["evaluate", str(out), "--json"] + (["--weights", w] if w else []))
     assert res.exit_code == 0, res.output
     again = json.loads((out / "evaluation" / "summary.json").read_text())
+    assert json.loads(res.stdout) == again and "verified" in res.stderr
     assert again["retrieval"]["f1_max"] == summary["retrieval"]["f1_max"]
-    assert again["pair"] == summary["pair"]
+    assert_json_close(again["pair"], summary["pair"])  # rescored: other batch shapes, other BLAS kernels
     assert again["retrieval_verified"]["f1_max"] == pytest.approx(summary["retrieval_verified"]["f1_max"])
     assert "verified" in res.output
     g = read_g2o(out / "posegraph.g2o")

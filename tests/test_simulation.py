@@ -190,7 +190,7 @@ def test_cli_writes_log_and_preview(tmp_path, capsys):
     assert exc.value.code in (0, None)
     assert out.read_bytes()[:13] == b"#ROSBAG V2.0\n"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "scans" in capsys.readouterr().out
+    assert "scans" in capsys.readouterr().err  # status lines on stderr: stdout is for data
 
 
 @pytest.mark.parametrize(

@@ -1,36 +1,64 @@
 """Command-line interface: thin commands that build pipeline objects; the only place that prints
-and chooses exit codes."""
+and chooses exit codes.
+
+This module is the console script's entry point (`sgpr_logs.cli:main`) and stays light: the
+commands (typer, rich, and through them torch and the readers) are imported inside `main`, so that
+Ctrl-C or SIGTERM while they load ends with one line, not a traceback.
+"""
 
 from __future__ import annotations
 
-import logging
 import sys
-
-# Each module adds its commands to `app` on import.
-from sgpr_logs.cli import detect_commands as _detect_commands  # noqa: F401
-from sgpr_logs.cli import graph_commands as _graph_commands  # noqa: F401
-from sgpr_logs.cli import info_command as _info_command  # noqa: F401
-from sgpr_logs.cli import model_commands as _model_commands  # noqa: F401
-from sgpr_logs.cli import simulate_command as _simulate_command  # noqa: F401
-from sgpr_logs.cli.app import app
+from typing import Any
 
 EXIT_USER_ERROR = 2
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
-    from sgpr_logs.errors import SgprError
+    """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback;
+    so do Ctrl-C (exit 130) and SIGTERM (exit 143), also while the commands are being imported."""
+    try:
+        from sgpr_logs.cli.signals import SIGINT, interrupt_signals
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+    with interrupt_signals() as caught:
+        try:
+            _run(argv)
+        except KeyboardInterrupt:
+            caught.signal = caught.signal or SIGINT  # also one raised without our handler
+        except SystemExit:
+            if caught.signal is None:
+                raise
+            # typer turns KeyboardInterrupt into exit 130 (older releases: "Aborted!", exit 1)
+        if caught.signal is not None:
+            print(caught.message, file=sys.stderr)
+            sys.exit(EXIT_TERMINATED if caught.terminated else EXIT_INTERRUPTED)
+
+
+def _run(argv: list[str] | None) -> None:
+    import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from sgpr_logs.cli.app import app
+    from sgpr_logs.errors import SgprError
+
     try:
         app(args=argv, prog_name="sgpr-logs")
     except SgprError as exc:
         print(f"error: {exc.one_line()}", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        sys.exit(EXIT_INTERRUPTED)
+
+
+def __getattr__(name: str) -> Any:
+    """`sgpr_logs.cli.app` (the Typer app with every command) on first use, not at import."""
+    if name == "app":
+        from sgpr_logs.cli.app import app
+
+        return app
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 if __name__ == "__main__":

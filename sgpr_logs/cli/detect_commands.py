@@ -34,12 +34,15 @@ class RichProgress:
     def __init__(self) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+        from sgpr_logs.cli.output import status_console
+
         self._bars = Progress(
             TextColumn("{task.description:<16}"),
             BarColumn(),
             MofNCompleteColumn(),
             TimeElapsedColumn(),
             transient=False,
+            console=status_console(),
         )
         self._tasks: dict[str, Any] = {}
 
@@ -230,6 +233,9 @@ def detect(
         typer.Option("--with-input", help="Also write a copy of the input MCAP with the result channels."),
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summary.")] = False,
+    json_summary: Annotated[
+        bool, typer.Option("--json", help="Print the summary as one JSON object on stdout.")
+    ] = False,
     cloud_topic: CloudTopic = None,
     label_topic: LabelTopic = None,
     label_field: LabelField = "label",
@@ -239,9 +245,10 @@ def detect(
     gt_file: GtFile = None,
     stamp_source: StampSource = "header",
 ) -> None:
-    """Find loop closures in a log: candidates, keyframes, loops.mcap, posegraph.g2o, evaluation."""
-    from rich.console import Console
+    """Find loop closures in a log: candidates, keyframes, loops.mcap, posegraph.g2o, evaluation.
 
+    Progress and the summary table go to stderr; --json prints the summary on stdout."""
+    from sgpr_logs.cli.output import print_json, status_console
     from sgpr_logs.pipeline import NoProgress, run_detection
     from sgpr_logs.reader.options import read_options
 
@@ -285,14 +292,18 @@ def detect(
     if read:
         overrides["read"] = read
     if quiet:
-        run_detection(log, config, output, progress=NoProgress(), **overrides)
-        return
-    console = Console(stderr=True)
-    with RichProgress() as bars:
-        result = run_detection(log, config, output, progress=bars, **overrides)
-    Console().print(_summary_table(result.summary, result.evaluation))
-    if result.evaluation is None:
-        console.print("no ground truth in the log: pass --gt-topic or --gt-file for the evaluation report")
+        result = run_detection(log, config, output, progress=NoProgress(), **overrides)
+    else:
+        with RichProgress() as bars:
+            result = run_detection(log, config, output, progress=bars, **overrides)
+        console = status_console()
+        console.print(_summary_table(result.summary, result.evaluation))
+        if result.evaluation is None:
+            console.print(
+                "no ground truth in the log: pass --gt-topic or --gt-file for the evaluation report"
+            )
+    if json_summary:
+        print_json({**result.summary, "evaluation": result.evaluation})
 
 
 @app.command()
@@ -303,11 +314,16 @@ def evaluate(
         Optional[Path],  # noqa: UP045
         typer.Option("--weights", help="Weights to rescore with (default: those of the run)."),
     ] = None,
+    json_summary: Annotated[
+        bool, typer.Option("--json", help="Print the evaluation summary as one JSON object on stdout.")
+    ] = False,
 ) -> None:
-    """Re-run the evaluation of a results folder against ground truth, without detection."""
-    from rich.console import Console
+    """Re-run the evaluation of a results folder against ground truth, without detection.
+
+    The table goes to stderr; --json prints the summary on stdout."""
     from rich.table import Table
 
+    from sgpr_logs.cli.output import print_json, status_console
     from sgpr_logs.config import load_config
     from sgpr_logs.pipeline import evaluate_results
 
@@ -339,5 +355,8 @@ def evaluate(
                 f"{m['average_precision']:.3f}",
                 str(m["positives"]),
             )
-    Console().print(table)
-    Console(stderr=True).print(f"written: {results_dir / 'evaluation'}")
+    console = status_console()
+    console.print(table)
+    console.print(f"written: {results_dir / 'evaluation'}")
+    if json_summary:
+        print_json(summary)

@@ -120,4 +120,5 @@ def graphs(
         source=log,
     )
     if not quiet:
-        typer.echo(f"{result.keyframes} graphs from {placed} scans in {result.folder} ({result.index.name})")
+        line = f"{result.keyframes} graphs from {placed} scans in {result.folder} ({result.index.name})"
+        typer.echo(line, err=True)

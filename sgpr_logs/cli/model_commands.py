@@ -117,5 +117,6 @@ def train(
     typer.echo(
         f"best epoch {result.best_epoch}: val per-query F1-max "
         f"{result.best_metrics.get('val_per_query_f1_max', float('nan')):.3f}, pair F1-max "
-        f"{result.best_metrics.get('val_pair_f1_max', float('nan')):.3f} -> {output}"
+        f"{result.best_metrics.get('val_pair_f1_max', float('nan')):.3f} -> {output}",
+        err=True,
     )

@@ -110,10 +110,11 @@ def simulate_command(
         summary = simulate(cfg, output, fmt=fmt, zstd_level=zstd_level)
         typer.echo(
             f"wrote {summary.path}: {summary.scans} scans, {summary.points} points, "
-            f"{summary.duration_s:.1f} s, {summary.length_m:.0f} m"
+            f"{summary.duration_s:.1f} s, {summary.length_m:.0f} m",
+            err=True,
         )
     if preview is not None:
         from sgpr_logs.simulation.preview import render_preview
 
         render_preview(cfg, preview, scan=preview_scan)
-        typer.echo(f"wrote {preview}")
+        typer.echo(f"wrote {preview}", err=True)
