@@ -95,9 +95,48 @@ def field_names() -> set[str]:
     return {f.name for f in fields(DetectConfig)}
 
 
+# The `detect` flag of each field that has one (tests/test_cli_words.py checks them against the
+# command); the other fields are set in a --config file.
+CLI_FLAGS: dict[str, str] = {
+    "threshold": "--threshold",
+    "top_k": "--top-k",
+    "all_queries": "--all-queries",
+    "time_window_s": "--time-window",
+    "distance_window_m": "--distance-window",
+    "nms_radius_m": "--nms-radius",
+    "keyframe_distance_m": "--keyframe-distance",
+    "keyframe_angle_deg": "--keyframe-angle",
+    "keyframe_time_s": "--keyframe-time",
+    "label_map": "--label-map",
+    "weights": "--weights",
+    "score_order": "--score-order",
+    "geometry_check": "--geometry-check",
+    "verify_top_k": "--verify-top-k",
+    "workers": "--workers",
+    "with_input": "--with-input",
+}
+
+
+def help_default(name: str) -> str:
+    """A field's default as the commands' help shows it ("default 0.5", "default off"), so that
+    help texts follow DetectConfig instead of repeating its numbers."""
+    value = next(f.default for f in fields(DetectConfig) if f.name == name)
+    if value is None:
+        return "off"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def option_hint(name: str, path: str | Path | None = None) -> str:
+    """What sets field `name`: its flag, or its key in a config file (named when it came from one)."""
+    flag = CLI_FLAGS.get(name)
+    if path is not None:
+        return f"{name} in the config file" + (f" or {flag}" if flag else "")
+    return flag or f"{name} in a --config file"
+
+
 def _check(ok: bool, name: str, message: str, path: str | Path | None) -> None:
     if not ok:
-        raise ConfigError(f"{name}: {message}", path=path, option=f"--{name.replace('_', '-')}")
+        raise ConfigError(f"{name}: {message}", path=path, option=option_hint(name, path))
 
 
 def validate(cfg: DetectConfig, path: str | Path | None = None) -> None:
@@ -248,8 +287,10 @@ def config_from_mapping(
     merged["read"] = {**base.read, **read}
     try:
         cfg = DetectConfig(**merged)
-    except ConfigError as exc:
-        raise ConfigError(exc.message, path=path, option=exc.option) from exc
+    except ConfigError as exc:  # a value of the file: name its key there (validate names the field first)
+        name = exc.message.split(":", 1)[0]
+        option = option_hint(name, path) if name in names and path is not None else exc.option
+        raise ConfigError(exc.message, path=path, option=option) from exc
     return cfg
 
 

@@ -488,7 +488,7 @@ def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
     try:
         yield from scans
     except PoseError as exc:
-        if exc.topic:
+        if exc.topic or (exc.path and Path(exc.path) != path):  # or about a pose / gt file: as it is
             raise
         raise PoseError(
             f"its clouds cannot be placed: {exc.message}",

@@ -8,6 +8,7 @@ from typing import Annotated, Any, ClassVar, Optional
 import typer
 
 from sgpr_logs.cli.app import app
+from sgpr_logs.config import help_default
 from sgpr_logs.reader.options import (
     CloudTopic,
     GtFile,
@@ -119,11 +120,19 @@ def detect(
     ] = None,
     threshold: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option("--threshold", help="Score a candidate needs (default 0.5).", rich_help_panel=_DETECT),
+        typer.Option(
+            "--threshold",
+            help=f"Score a candidate needs (default {help_default('threshold')}).",
+            rich_help_panel=_DETECT,
+        ),
     ] = None,
     top_k: Annotated[
         Optional[int],  # noqa: UP045
-        typer.Option("--top-k", help="Matches kept per query (default 1).", rich_help_panel=_DETECT),
+        typer.Option(
+            "--top-k",
+            help=f"Matches kept per query (default {help_default('top_k')}).",
+            rich_help_panel=_DETECT,
+        ),
     ] = None,
     all_queries: Annotated[
         bool,
@@ -137,7 +146,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--time-window",
-            help="Seconds a match must lie in the past (default 30).",
+            help=f"Seconds a match must lie in the past (default {help_default('time_window_s')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -145,7 +154,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--distance-window",
-            help="Metres of travel a match must lie behind (default 30).",
+            help=f"Metres of travel a match must lie behind (default {help_default('distance_window_m')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -153,7 +162,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-distance",
-            help="Metres of travel between keyframes (default 1).",
+            help=f"Metres of travel between keyframes (default {help_default('keyframe_distance_m')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -161,7 +170,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-angle",
-            help="Degrees of turn that also make a keyframe (default off).",
+            help=f"Degrees of turn that also make a keyframe (default {help_default('keyframe_angle_deg')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -169,7 +178,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-time",
-            help="Seconds that also make a keyframe (default off).",
+            help=f"Seconds that also make a keyframe (default {help_default('keyframe_time_s')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -177,7 +186,8 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--nms-radius",
-            help="Metres of travel within which weaker duplicate loops are suppressed (default 5; 0 off).",
+            help="Metres of travel within which weaker duplicate loops are suppressed "
+            f"(default {help_default('nms_radius_m')}; 0 off).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -218,14 +228,17 @@ def detect(
         Optional[int],  # noqa: UP045
         typer.Option(
             "--verify-top-k",
-            help="SG-PR matches per query checked geometrically and re-ranked (default 20; 0: only top-k).",
+            help="SG-PR matches per query checked geometrically and re-ranked "
+            f"(default {help_default('verify_top_k')}; 0: only top-k).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
     workers: Annotated[
         Optional[int],  # noqa: UP045
         typer.Option(
-            "--workers", help="Processes for graphs and the geometric check (default 2; 1: one).", min=1
+            "--workers",
+            help=f"Processes for graphs and the geometric check (default {help_default('workers')}; 1: one).",
+            min=1,
         ),
     ] = None,
     with_input: Annotated[

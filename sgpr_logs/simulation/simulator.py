@@ -53,7 +53,9 @@ class SimConfig:
             )
         lc = self.lidar
         if lc.beams < 2 or lc.columns < 16 or lc.fov_up_deg <= lc.fov_down_deg or lc.max_range_m <= 0:
-            raise ConfigError("invalid LiDAR geometry", option="--beams / --columns / --fov")
+            raise ConfigError(
+                "invalid LiDAR geometry", option="--beams / --columns / --fov-up / --fov-down / --max-range"
+            )
 
 
 class SimScan(NamedTuple):
