@@ -8,7 +8,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from sgpr_logs.cli import app
+from sgpr_logs.cli.app import app
 
 runner = CliRunner()
 

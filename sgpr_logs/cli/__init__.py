@@ -3,13 +3,13 @@ and chooses exit codes.
 
 This module is the console script's entry point (`sgpr_logs.cli:main`) and stays light: the
 commands (typer, rich, and through them torch and the readers) are imported inside `main`, so that
-Ctrl-C or SIGTERM while they load ends with one line, not a traceback.
+Ctrl-C or SIGTERM while they load ends with one line, not a traceback. The Typer app (every
+command registered) is `sgpr_logs.cli.app.app`.
 """
 
 from __future__ import annotations
 
 import sys
-from typing import Any
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
@@ -50,15 +50,6 @@ def _run(argv: list[str] | None) -> None:
     except SgprError as exc:
         print(f"error: {exc.one_line()}", file=sys.stderr)
         sys.exit(EXIT_USER_ERROR)
-
-
-def __getattr__(name: str) -> Any:
-    """`sgpr_logs.cli.app` (the Typer app with every command) on first use, not at import."""
-    if name == "app":
-        from sgpr_logs.cli.app import app
-
-        return app
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 if __name__ == "__main__":
