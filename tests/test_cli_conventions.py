@@ -144,3 +144,17 @@ def test_a_forked_worker_dies_of_sigterm_as_before() -> None:
         child.start()
         child.join(30)
     assert child.exitcode == -signal.SIGTERM
+
+
+def test_json_summary_is_one_line_of_strict_json(capsys) -> None:
+    """numpy numbers and paths become JSON numbers and strings, NaN null (jq rejects NaN)."""
+    import json
+
+    import numpy as np
+
+    from sgpr_logs.cli.output import print_json
+
+    print_json({"f1": np.float32(0.5), "n": np.int64(3), "nan": float("nan"), "dir": Path("/x"), "l": [1.0]})
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+    assert json.loads(out) == {"f1": 0.5, "n": 3, "nan": None, "dir": "/x", "l": [1.0]}
