@@ -8,6 +8,7 @@ from typing import Annotated, Any, ClassVar, Optional
 import typer
 
 from sgpr_logs.cli.app import app
+from sgpr_logs.config import help_default
 from sgpr_logs.reader.options import (
     CloudTopic,
     GtFile,
@@ -36,12 +37,15 @@ class RichProgress:
     def __init__(self) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+        from sgpr_logs.cli.output import status_console
+
         self._bars = Progress(
             TextColumn("{task.description:<16}"),
             BarColumn(),
             MofNCompleteColumn(),
             TimeElapsedColumn(),
             transient=False,
+            console=status_console(),
         )
         self._tasks: dict[str, Any] = {}
 
@@ -120,11 +124,19 @@ def detect(
     ] = None,
     threshold: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option("--threshold", help="Score a candidate needs (default 0.5).", rich_help_panel=_DETECT),
+        typer.Option(
+            "--threshold",
+            help=f"Score a candidate needs (default {help_default('threshold')}).",
+            rich_help_panel=_DETECT,
+        ),
     ] = None,
     top_k: Annotated[
         Optional[int],  # noqa: UP045
-        typer.Option("--top-k", help="Matches kept per query (default 1).", rich_help_panel=_DETECT),
+        typer.Option(
+            "--top-k",
+            help=f"Matches kept per query (default {help_default('top_k')}).",
+            rich_help_panel=_DETECT,
+        ),
     ] = None,
     all_queries: Annotated[
         bool,
@@ -138,7 +150,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--time-window",
-            help="Seconds a match must lie in the past (default 30).",
+            help=f"Seconds a match must lie in the past (default {help_default('time_window_s')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -146,7 +158,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--distance-window",
-            help="Metres of travel a match must lie behind (default 30).",
+            help=f"Metres of travel a match must lie behind (default {help_default('distance_window_m')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -154,7 +166,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-distance",
-            help="Metres of travel between keyframes (default 1).",
+            help=f"Metres of travel between keyframes (default {help_default('keyframe_distance_m')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -162,7 +174,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-angle",
-            help="Degrees of turn that also make a keyframe (default off).",
+            help=f"Degrees of turn that also make a keyframe (default {help_default('keyframe_angle_deg')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -170,7 +182,7 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-time",
-            help="Seconds that also make a keyframe (default off).",
+            help=f"Seconds that also make a keyframe (default {help_default('keyframe_time_s')}).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -178,7 +190,8 @@ def detect(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--nms-radius",
-            help="Metres of travel within which weaker duplicate loops are suppressed (default 5; 0 off).",
+            help="Metres of travel within which weaker duplicate loops are suppressed "
+            f"(default {help_default('nms_radius_m')}; 0 off).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
@@ -219,14 +232,17 @@ def detect(
         Optional[int],  # noqa: UP045
         typer.Option(
             "--verify-top-k",
-            help="SG-PR matches per query checked geometrically and re-ranked (default 20; 0: only top-k).",
+            help="SG-PR matches per query checked geometrically and re-ranked "
+            f"(default {help_default('verify_top_k')}; 0: only top-k).",
             rich_help_panel=_DETECT,
         ),
     ] = None,
     workers: Annotated[
         Optional[int],  # noqa: UP045
         typer.Option(
-            "--workers", help="Processes for graphs and the geometric check (default 2; 1: one).", min=1
+            "--workers",
+            help=f"Processes for graphs and the geometric check (default {help_default('workers')}; 1: one).",
+            min=1,
         ),
     ] = None,
     with_input: Annotated[
@@ -234,6 +250,9 @@ def detect(
         typer.Option("--with-input", help="Also write a copy of the input MCAP with the result channels."),
     ] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summary.")] = False,
+    json_summary: Annotated[
+        bool, typer.Option("--json", help="Print the summary as one JSON object on stdout.")
+    ] = False,
     cloud_topic: CloudTopic = None,
     label_topic: LabelTopic = None,
     label_field: LabelField = "label",
@@ -245,9 +264,10 @@ def detect(
     pose_frame: PoseFrame = None,
     stamp_source: StampSource = "header",
 ) -> None:
-    """Find loop closures in a log: candidates, keyframes, loops.mcap, posegraph.g2o, evaluation."""
-    from rich.console import Console
+    """Find loop closures in a log: candidates, keyframes, loops.mcap, posegraph.g2o, evaluation.
 
+    Progress and the summary table go to stderr; --json prints the summary on stdout."""
+    from sgpr_logs.cli.output import print_json, status_console
     from sgpr_logs.pipeline import NoProgress, run_detection
     from sgpr_logs.reader.options import read_options
 
@@ -302,14 +322,18 @@ def detect(
     if read:
         overrides["read"] = read
     if quiet:
-        run_detection(log, config, output, progress=NoProgress(), **overrides)
-        return
-    console = Console(stderr=True)
-    with RichProgress() as bars:
-        result = run_detection(log, config, output, progress=bars, **overrides)
-    Console().print(_summary_table(result.summary, result.evaluation))
-    if result.evaluation is None:
-        console.print("no ground truth in the log: pass --gt-topic or --gt-file for the evaluation report")
+        result = run_detection(log, config, output, progress=NoProgress(), **overrides)
+    else:
+        with RichProgress() as bars:
+            result = run_detection(log, config, output, progress=bars, **overrides)
+        console = status_console()
+        console.print(_summary_table(result.summary, result.evaluation))
+        if result.evaluation is None:
+            console.print(
+                "no ground truth in the log: pass --gt-topic or --gt-file for the evaluation report"
+            )
+    if json_summary:
+        print_json({**result.summary, "evaluation": result.evaluation})
 
 
 @app.command()
@@ -327,11 +351,16 @@ def evaluate(
         Optional[Path],  # noqa: UP045
         typer.Option("--weights", help="Weights to rescore with (default: those of the run)."),
     ] = None,
+    json_summary: Annotated[
+        bool, typer.Option("--json", help="Print the evaluation summary as one JSON object on stdout.")
+    ] = False,
 ) -> None:
-    """Re-run the evaluation of a results folder against ground truth, without detection."""
-    from rich.console import Console
+    """Re-run the evaluation of a results folder against ground truth, without detection.
+
+    The table goes to stderr; --json prints the summary on stdout."""
     from rich.table import Table
 
+    from sgpr_logs.cli.output import print_json, status_console
     from sgpr_logs.config import load_config
     from sgpr_logs.pipeline import evaluate_results
 
@@ -363,9 +392,12 @@ def evaluate(
                 f"{m['average_precision']:.3f}",
                 str(m["positives"]),
             )
-    Console().print(table)
+    console = status_console()
+    console.print(table)
     if summary.get("ground_truth"):
-        Console().print(
+        console.print(
             f"ground truth: {summary['ground_truth']['text']}", markup=False, highlight=False, soft_wrap=True
         )
-    Console(stderr=True).print(f"written: {results_dir / 'evaluation'}")
+    console.print(f"written: {results_dir / 'evaluation'}")
+    if json_summary:
+        print_json(summary)
