@@ -492,7 +492,7 @@ def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
     except PoseError as exc:
         if exc.topic or (exc.path and Path(exc.path) != path):  # or about a pose / gt file: as it is
             raise
-        if exc.option and exc.option.startswith(("--gt-", "--pose-file", "--pose-frame")):
+        if exc.option in ("--gt-file", "--gt-frame", "--gt-topic", "--pose-file", "--pose-frame"):
             # A pose or ground-truth file's fault (named with its line): not the clouds'.
             raise PoseError(exc.message, path=exc.path or path, option=exc.option) from None
         raise PoseError(

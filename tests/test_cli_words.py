@@ -114,5 +114,6 @@ def test_a_pose_file_error_speaks_of_the_file_not_of_clouds(tmp_path: Path, caps
     with pytest.raises(SystemExit) as exc:
         main(["detect", str(town), option, str(bad), "-q", "-o", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip()
-    assert exc.value.code == 2 and err.startswith(f"error: {bad}: a pose file needs 8 columns")
+    assert exc.value.code == 2 and err.startswith(f"error: {bad}: line 1 has 3 columns; a ")
+    assert ("ground-truth file" if option == "--gt-file" else "pose file") + " needs 8 columns" in err
     assert "cloud" not in err and err.endswith(f"(use {option})") and "\n" not in err

@@ -174,7 +174,7 @@ def test_detect_with_gt_frame_on_the_sample_log(sample_run: tuple[Path, Path], t
         "base_link",
     )
     assert res.returncode == 0, res.stderr
-    assert "ground truth" in res.stdout and "base_link->lidar" in res.stdout
+    assert "ground truth" in res.stderr and "base_link->lidar" in res.stderr
     framed = json.loads((tmp_path / "f.sgpr" / "evaluation" / "summary.json").read_text())
     in_log = json.loads((out / "evaluation" / "summary.json").read_text())
     assert framed["retrieval_verified"]["f1_max"] == pytest.approx(
@@ -185,7 +185,15 @@ def test_detect_with_gt_frame_on_the_sample_log(sample_run: tuple[Path, Path], t
     np.testing.assert_allclose(b[gt].to_numpy(), a[gt].to_numpy(), atol=1e-5)
     # A frame the log's TF lacks: one line, exit 2.
     bad = _cli(
-        "detect", str(SAMPLE), "-o", str(tmp_path / "g.sgpr"), "--gt-file", str(tum), "--gt-frame", "imu"
+        "detect",
+        str(SAMPLE),
+        "-o",
+        str(tmp_path / "g.sgpr"),
+        "--gt-file",
+        str(tum),
+        "--gt-frame",
+        "imu",
+        "-q",
     )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
     assert (

@@ -44,7 +44,7 @@ class PoseTable:
 
 def file_noun(option: str) -> str:
     """How errors name the file: the ground truth or the pose file, after the option given."""
-    return "ground-truth file" if option.startswith("--gt") else "pose file"
+    return "ground-truth file" if option in ("--gt-file", "--gt-frame") else "pose file"
 
 
 def _stamp_ns(text: str) -> int:
