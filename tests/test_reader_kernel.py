@@ -46,7 +46,8 @@ def _assert_same(a, b) -> None:
     else:
         assert a.labels.dtype == b.labels.dtype == np.uint32
         np.testing.assert_array_equal(a.labels, b.labels)
-    assert (a.dropped, a.frame_id, a.stamp_ns) == (b.dropped, b.frame_id, b.stamp_ns)
+    assert (a.dropped, a.out_of_range, a.extra_bytes) == (b.dropped, b.out_of_range, b.extra_bytes)
+    assert (a.frame_id, a.stamp_ns) == (b.frame_id, b.stamp_ns)
 
 
 def _columns(n: int, rng: np.random.Generator, label_dtype=None) -> dict[str, np.ndarray]:
@@ -57,6 +58,9 @@ def _columns(n: int, rng: np.random.Generator, label_dtype=None) -> dict[str, np
     xyz[(bad >= 0.07) & (bad < 0.08), 2] = -np.inf
     xyz[(bad >= 0.08) & (bad < 0.09)] = 3e38  # finite coordinates whose sum overflows: dropped by both
     xyz[(bad >= 0.09) & (bad < 0.10), 1] = -0.0
+    xyz[(bad >= 0.10) & (bad < 0.11), 0] = 1e38  # finite, absurd: dropped and counted by both
+    xyz[(bad >= 0.11) & (bad < 0.12), 2] = -2e4  # beyond MAX_COORD_M
+    xyz[(bad >= 0.12) & (bad < 0.13), 1] = -1e4  # on the bound: kept
     cols = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
     if label_dtype is not None:
         info = np.iinfo(label_dtype)
@@ -87,6 +91,11 @@ def test_same_rows_as_numpy_on_every_layout(monkeypatch, calls, layout, label_dt
     want = _numpy_decode(monkeypatch, msg)
     _assert_same(got, want)
     assert 0 < got.dropped < 5000
+    absurd = np.isfinite(np.c_[cols["x"], cols["y"], cols["z"]]).all(1) & (
+        np.abs(np.c_[cols["x"], cols["y"], cols["z"]]).max(1) > 1e4
+    )
+    assert got.out_of_range == int(absurd.sum()) > 0
+    assert (np.abs(got.xyz) <= 1e4).all() and (got.xyz == -1e4).any()
 
 
 def test_ros_numpy_15_byte_packing(monkeypatch, calls):
@@ -154,7 +163,7 @@ def test_numpy_path_without_numba(monkeypatch):
     cols = _columns(50, np.random.default_rng(6), np.uint32)
     out = decode_pointcloud2(cloud_msg(1, "f", cols))
     assert pointcloud2._KERNEL is None
-    keep = np.isfinite(cols["x"] + cols["y"] + cols["z"])
+    keep = np.abs(np.c_[cols["x"], cols["y"], cols["z"]]).max(1) <= 1e4  # NaN compares False
     np.testing.assert_array_equal(out.labels, cols["label"][keep])
 
 
@@ -168,8 +177,9 @@ def test_kernel_runs_without_a_writable_cache_directory(tmp_path):
         "assert k._kernel._cache.__class__.__name__ == 'NullCache'\n"
         "pts = np.array([[1, 2, 3, 9], [np.nan, 0, 0, 8]], '<f4')\n"
         "pts[:, 3] = pts[:, 3].astype('<u4').view('<f4')\n"
-        "xyz, lab = k.decode_points(pts.view(np.uint8).reshape(-1), 2, 16, (0, 4, 8), 12, k.U32, None)\n"
-        "assert xyz.tolist() == [[1, 2, 3]] and lab.tolist() == [9], (xyz, lab)\n"
+        "buf = pts.view(np.uint8).reshape(-1)\n"
+        "xyz, lab, far = k.decode_points(buf, 2, 16, (0, 4, 8), 12, k.U32, None, 1e4)\n"
+        "assert xyz.tolist() == [[1, 2, 3]] and lab.tolist() == [9] and far == 0, (xyz, lab)\n"
     )
     done = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120

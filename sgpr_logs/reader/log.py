@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sgpr_logs.errors import LabelError, MessageDecodeError, SgprError, TopicError
+from sgpr_logs.reader.cloud_notes import CloudNotes
 from sgpr_logs.reader.containers import Container, RawMessage, TopicInfo, open_container
 from sgpr_logs.reader.pointcloud2 import (
     DEFAULT_LABEL_FIELD,
@@ -84,6 +85,7 @@ class Log:
         self._first_cloud = None
         self._warned_zero = False
         self._decoded_any = False  # whether scan_of has decoded a cloud yet
+        self._notes = CloudNotes(self.path)  # what decoding left out, warned once per topic
 
     # -- description -----------------------------------------------------------------------
 
@@ -234,7 +236,8 @@ class Log:
             log.warning("%s: %s message %d skipped: %s", self.path, raw.topic, index, exc.message)
             return None
         if cloud.dropped:
-            log.debug("%s: cloud %d: dropped %d non-finite points", raw.topic, index, cloud.dropped)
+            log.debug("%s: cloud %d: dropped %d invalid points", raw.topic, index, cloud.dropped)
+        self._notes.note(raw.topic, index, cloud)
         return Scan(
             stamp_ns=self._stamp(msg, raw),
             frame_id=cloud.frame_id,

@@ -8,6 +8,7 @@ covers every datatype, padding and unaligned packing; no per-point Python work. 
 
 from __future__ import annotations
 
+import itertools
 import logging
 import sys
 from dataclasses import dataclass
@@ -30,6 +31,11 @@ DATATYPE_NAMES: dict[int, str] = {
 }
 DEFAULT_LABEL_FIELD = "label"
 BLOCK = 4096  # points per block: 128 KB of 32-byte points, within L2
+# A coordinate beyond this (metres, either sign) is not a LiDAR return: the longest-range sensors
+# reach about 1 km, so 10 km leaves an order of magnitude for clouds in a local map frame, while
+# squares and sums of such values stay far inside float32. Rows beyond it are dropped like NaN rows
+# (and counted: a driver writing 1e38 or garbage should be seen, not clustered into the graphs).
+MAX_COORD_M = 1e4
 _UNSET = object()
 _KERNEL: object = _UNSET  # the pointcloud2_kernel module, None without numba; imported on first use
 
@@ -48,13 +54,17 @@ class CloudField:
 
 @dataclass(frozen=True)
 class DecodedCloud:
-    """xyz float32 (N, 3) and labels (N,) uint32 or None, finite rows only; `dropped` rows were not."""
+    """xyz float32 (N, 3) and labels (N,) uint32 or None, valid rows only (every coordinate within
+    MAX_COORD_M); `dropped` rows were not, `out_of_range` of them finite but beyond the bound.
+    `extra_bytes`: bytes of `data` past what the layout describes (ignored)."""
 
     xyz: np.ndarray
     labels: np.ndarray | None
     dropped: int
     frame_id: str
     stamp_ns: int
+    out_of_range: int = 0
+    extra_bytes: int = 0
 
 
 def cloud_fields(msg) -> list[CloudField]:
@@ -90,15 +100,20 @@ def _field_dtype(msg, names: list[str]) -> np.dtype:
     return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
 
 
-def _point_bytes(msg) -> tuple[np.ndarray, int]:
-    """The point records as one contiguous uint8 buffer (row padding removed) and the point count."""
+def _point_bytes(msg) -> tuple[np.ndarray, int, int]:
+    """The point records as one contiguous uint8 buffer (row padding removed), the point count and
+    the bytes of `data` past the layout's height * row_step (0 for a consistent message).
+
+    The last row's padding may be absent (the layout then ends at the last point); more bytes than
+    height * row_step are ignored and reported: PCL reads only the layout's part too, but they
+    usually mean a wrong width or height."""
     width, height = int(msg.width), int(msg.height)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     n = width * height
     data = np.frombuffer(msg.data, dtype=np.uint8) if not isinstance(msg.data, np.ndarray) else msg.data
     data = data.reshape(-1).view(np.uint8)
     if n == 0:
-        return data[:0], 0
+        return data[:0], 0, 0
     if point_step <= 0:
         raise MessageDecodeError(f"PointCloud2 point_step is {point_step} for {n} points")
     line = width * point_step
@@ -110,15 +125,16 @@ def _point_bytes(msg) -> tuple[np.ndarray, int]:
             f"PointCloud2 data holds {data.size} bytes, its layout ({height}x{width}, "
             f"point_step {point_step}, row_step {row_step}) needs {need}"
         )
+    extra = max(0, data.size - height * row_step)
     if row_step == line or height == 1:
-        return data[: n * point_step], n
+        return data[: n * point_step], n, extra
     rows = np.lib.stride_tricks.as_strided(data, shape=(height, line), strides=(row_step, 1))
-    return np.ascontiguousarray(rows).reshape(-1), n
+    return np.ascontiguousarray(rows).reshape(-1), n, extra
 
 
 def point_records(msg, names: list[str]) -> np.ndarray:
     """A structured (N,) view of the named fields."""
-    buf, n = _point_bytes(msg)
+    buf, n, _ = _point_bytes(msg)
     dtype = _field_dtype(msg, names)
     if n == 0:
         return np.zeros(0, dtype=dtype)
@@ -188,22 +204,25 @@ def _labels_of(records: np.ndarray, name: str) -> np.ndarray:
     return values
 
 
-def _finite_rows(
+def _valid_rows(
     src: np.ndarray, raw_f4: bool, lab_src: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """float32 (K, 3) finite rows of `src` and the uint32 labels of the same rows."""
+) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """float32 (K, 3) rows of `src` whose coordinates all lie within MAX_COORD_M, the uint32
+    labels of the same rows, and how many finite rows were dropped for lying beyond it."""
     n = src.shape[0]
     # Block by block (BLOCK points stay in L2 while each is gathered, checked and compacted) into
     # preallocated outputs: every point is read from the message once and written once, and a
-    # block without bad rows (nearly all of them) is not compacted at all. NaN and inf propagate
-    # through x + y + z (inf - inf is NaN), so one sum finds every bad row (rows whose sum
-    # overflows, |coordinate| > 1e38, go too).
+    # block without bad rows (nearly all of them) is not compacted at all. NaN propagates through
+    # the largest |coordinate| of a row and compares False, so one test finds every bad row.
+    limit = np.float32(MAX_COORD_M)
+    far = 0
     rows = np.empty((n, 3), dtype=np.float32)
     flat = rows.view("V12").reshape(n)  # one 12-byte item per row: boolean indexing is fast on it
     dst = flat if raw_f4 else rows
     out_labels = np.empty(n, dtype=np.uint32) if lab_src is not None else None
     total = np.empty(min(n, BLOCK), dtype=np.float32)
     finite = np.empty(min(n, BLOCK), dtype=bool)
+    absolute = np.empty((min(n, BLOCK), 3), dtype=np.float32)
     kept = 0
     with np.errstate(invalid="ignore", over="ignore"):
         for start in range(0, n, BLOCK):
@@ -211,16 +230,18 @@ def _finite_rows(
             m = stop - start
             dst[kept : kept + m] = src[start:stop]  # gathers (and converts) into place
             block = rows[kept : kept + m]
-            s, ok = total[:m], finite[:m]
-            np.add(block[:, 0], block[:, 1], out=s)
-            np.add(s, block[:, 2], out=s)
-            np.isfinite(s, out=ok)
+            s, ok, a = total[:m], finite[:m], absolute[:m]
+            np.abs(block, out=a)
+            np.maximum(a[:, 0], a[:, 1], out=s)
+            np.maximum(s, a[:, 2], out=s)
+            np.less_equal(s, limit, out=ok)
             if ok.all():
                 if out_labels is not None:
                     out_labels[kept : kept + m] = lab_src[start:stop]
                 kept += m
                 continue
             good = int(np.count_nonzero(ok))
+            far += int(np.count_nonzero(np.isfinite(s))) - good
             flat[kept : kept + good] = flat[kept : kept + m][ok]  # the right side is a copy first
             if out_labels is not None:
                 out_labels[kept : kept + good] = lab_src[start:stop][ok]
@@ -234,7 +255,7 @@ def _finite_rows(
         rows.resize((kept, 3), refcheck=False)
         if out_labels is not None:
             out_labels.resize(kept, refcheck=False)
-    return rows, out_labels
+    return rows, out_labels, far
 
 
 def _kernel_module():
@@ -253,10 +274,11 @@ def _kernel_module():
 
 def _compiled_rows(
     msg, by_name: dict[str, CloudField], buf: np.ndarray, n: int, label_name: str | None, labels
-) -> tuple[np.ndarray, np.ndarray | None] | None:
-    """The finite rows from the compiled kernel, or None for any layout it does not take (the
-    numpy path then decodes, and raises for a bad layout): it needs little-endian float32 x, y, z
-    and a 1, 2 or 4-byte integer label field or integer label-topic labels, all inside point_step."""
+) -> tuple[np.ndarray, np.ndarray | None, int] | None:
+    """The valid rows and the out-of-range count from the compiled kernel, or None for any layout
+    it does not take (the numpy path then decodes, and raises for a bad layout): it needs
+    little-endian float32 x, y, z and a 1, 2 or 4-byte integer label field or integer label-topic
+    labels, all inside point_step."""
     if n == 0 or msg.is_bigendian or sys.byteorder != "little":
         return None
     step = int(msg.point_step)
@@ -286,7 +308,7 @@ def _compiled_rows(
         external = np.ascontiguousarray(labels.astype(np.uint32, copy=False))
     else:
         mode = kernel.NO_LABEL
-    return kernel.decode_points(buf, n, step, tuple(offsets), label_offset, mode, external)
+    return kernel.decode_points(buf, n, step, tuple(offsets), label_offset, mode, external, MAX_COORD_M)
 
 
 def decode_pointcloud2(
@@ -295,8 +317,9 @@ def decode_pointcloud2(
     require_label: bool = False,
     labels: np.ndarray | None = None,
 ) -> DecodedCloud:
-    """Finite xyz rows and their labels: from `label_field` when the cloud has it, or `labels`
-    given per raw point (a label topic); non-finite rows are dropped from both."""
+    """Valid xyz rows and their labels: from `label_field` when the cloud has it, or `labels`
+    given per raw point (a label topic); rows with a NaN, inf or a coordinate beyond MAX_COORD_M
+    are dropped from both."""
     by_name: dict[str, CloudField] = {}
     for f in cloud_fields(msg):
         by_name.setdefault(f.name, f)
@@ -309,21 +332,49 @@ def decode_pointcloud2(
             f"the cloud has no field {label_field!r} (fields: {', '.join(sorted(by_name))})",
             option="--label-field",
         )
-    buf, n = _point_bytes(msg)
+    _check_overlaps(msg, by_name, ["x", "y", "z", *([label_field] if use_label else [])])
+    buf, n, extra = _point_bytes(msg)
     lab_src = _label_source(msg, by_name, buf, n, label_field) if use_label else labels
     if lab_src is not None and lab_src.shape[0] != n:
         raise LabelError(f"{lab_src.shape[0]} labels for a cloud of {n} points")
     compiled = _compiled_rows(msg, by_name, buf, n, label_field if use_label else None, labels)
     if compiled is not None:
-        xyz, out_labels = compiled
+        xyz, out_labels, far = compiled
     else:
         src, raw_f4 = _xyz_source(msg, by_name, buf, n)
-        xyz, out_labels = _finite_rows(src, raw_f4, lab_src)
+        xyz, out_labels, far = _valid_rows(src, raw_f4, lab_src)
     kept = xyz.shape[0]
     origin = getattr(msg, "origin", None)  # foxglove.PointCloud: points relative to a pose in the frame
     if origin is not None and kept:
         xyz = (xyz.astype(np.float64) @ origin[:3, :3].T + origin[:3, 3]).astype(np.float32)
-    return DecodedCloud(xyz, out_labels, n - kept, str(msg.header.frame_id).lstrip("/"), header_stamp_ns(msg))
+    frame = str(msg.header.frame_id).lstrip("/")
+    return DecodedCloud(xyz, out_labels, n - kept, frame, header_stamp_ns(msg), far, extra)
+
+
+def _check_overlaps(msg, by_name: dict[str, CloudField], names: list[str]) -> None:
+    """The fields read (x, y, z, the label) each inside point_step and none overlapping another:
+    overlapping offsets would read one value as two coordinates, a silent nonsense cloud."""
+    step = int(msg.point_step)
+    spans = []
+    for name in dict.fromkeys(names):
+        f = by_name[name]
+        code = DATATYPES.get(f.datatype)
+        if code is None:
+            continue  # the decoders name the unknown datatype
+        end = f.offset + np.dtype(code).itemsize * max(f.count, 1)
+        if f.offset < 0 or end > step:
+            raise MessageDecodeError(
+                f"PointCloud2 field {name!r} (offset {f.offset}, {end - f.offset} bytes) "
+                f"lies outside point_step {step}"
+            )
+        spans.append((f.offset, end, name))
+    spans.sort()
+    for (a0, a1, a), (b0, b1, b) in itertools.pairwise(spans):
+        if b0 < a1:
+            raise MessageDecodeError(
+                f"PointCloud2 fields {a!r} (bytes {a0}-{a1 - 1}) and {b!r} (bytes {b0}-{b1 - 1}) "
+                "overlap: the cloud's field layout is wrong"
+            )
 
 
 def decode_label_cloud(msg, label_field: str) -> np.ndarray:

@@ -1,8 +1,9 @@
 """One compiled pass over the points of the common PointCloud2 layout (numba).
 
 Little-endian float32 x, y, z at any offsets and an optional integer label (1, 2 or 4 bytes, or
-one uint32 per point from a label topic): each point is read once, its row kept when x + y + z is
-finite (the numpy path's test, in the same float32 arithmetic) and written compacted. numpy needs a
+one uint32 per point from a label topic): each point is read once, its row kept when every
+coordinate is within `pointcloud2.MAX_COORD_M` (NaN and inf are not: the numpy path's test) and
+written compacted; finite rows beyond the bound are counted, for the reader's warning. numpy needs a
 pass per column plus the mask and the compaction, several times a memcpy of the points; this loop
 costs less than one. Imported on first decode, not with the reader, because numba's import is slow;
 the numpy path in `pointcloud2` covers every other layout and machines without numba.
@@ -60,8 +61,10 @@ def _prefetch(typingctx, data, pos):
     return types.none(data, pos), codegen
 
 
-def _decode(data, n, step, ox, oy, oz, ol, mode, external, xyz, labels):  # pragma: no cover - compiled
+def _decode(data, n, step, ox, oy, oz, ol, mode, external, limit, xyz, labels):  # pragma: no cover - compiled
     kept = 0
+    far = 0
+    inf = np.float32(np.inf)
     p = 0
     end = n * step
     for i in range(n):
@@ -70,7 +73,7 @@ def _decode(data, n, step, ox, oy, oz, ol, mode, external, xyz, labels):  # prag
         x = _load(data, p + ox, np.float32)
         y = _load(data, p + oy, np.float32)
         z = _load(data, p + oz, np.float32)
-        # Written unconditionally (kept <= i < n), kept only when finite: no branch per point.
+        # Written unconditionally (kept <= i < n), kept only when valid: no branch per point.
         xyz[kept, 0] = x
         xyz[kept, 1] = y
         xyz[kept, 2] = z
@@ -86,10 +89,12 @@ def _decode(data, n, step, ox, oy, oz, ol, mode, external, xyz, labels):  # prag
             labels[kept] = np.uint32(np.int32(_load(data, p + ol, np.int8)) & 0xFFFFFFFF)
         elif mode == EXTERNAL:
             labels[kept] = external[i]
-        if np.isfinite((x + y) + z):
-            kept += 1
+        ax, ay, az = abs(x), abs(y), abs(z)
+        inside = (ax <= limit) & (ay <= limit) & (az <= limit)  # False for NaN
+        kept += inside
+        far += (not inside) & (ax < inf) & (ay < inf) & (az < inf)
         p += step
-    return kept
+    return kept, far
 
 
 def _compile(fn):
@@ -113,9 +118,11 @@ def decode_points(
     label_offset: int,
     mode: int,
     external: np.ndarray | None,
-) -> tuple[np.ndarray, np.ndarray | None] | None:
-    """Finite xyz float32 (K, 3) and uint32 labels (K,) or None, or None when the kernel cannot run
-    (numba failed to compile or cache here; the caller then decodes with numpy).
+    limit: float,
+) -> tuple[np.ndarray, np.ndarray | None, int] | None:
+    """Valid xyz float32 (K, 3), uint32 labels (K,) or None, and the count of finite rows dropped
+    for a coordinate beyond `limit`; or None when the kernel cannot run (numba failed to compile
+    or cache here; the caller then decodes with numpy).
 
     The caller guarantees the layout: `data` C-contiguous uint8 of at least n * step bytes, every
     field inside the point, `external` uint32 (n,) for EXTERNAL. The loop does no bounds checks."""
@@ -126,8 +133,19 @@ def decode_points(
     labels = np.empty(n, dtype=np.uint32) if mode != NO_LABEL else _NO_EXTERNAL
     ext = external if external is not None else _NO_EXTERNAL
     try:
-        kept = _kernel(
-            data, n, step, offsets[0], offsets[1], offsets[2], label_offset, mode, ext, xyz, labels
+        kept, far = _kernel(
+            data,
+            n,
+            step,
+            offsets[0],
+            offsets[1],
+            offsets[2],
+            label_offset,
+            mode,
+            ext,
+            np.float32(limit),
+            xyz,
+            labels,
         )
     except (NumbaError, OSError) as e:
         _broken = True
@@ -143,4 +161,4 @@ def decode_points(
         # (measured: +0.2 ms a 120k-point scan, a third of the decode); freeing the whole block
         # raises the threshold and later scans reuse heap memory.
         xyz, labels = xyz[:kept], labels[:kept]
-    return xyz, (labels if mode != NO_LABEL else None)
+    return xyz, (labels if mode != NO_LABEL else None), int(far)
