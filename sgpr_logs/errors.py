@@ -51,6 +51,10 @@ class PoseError(SgprError):
     """Poses are missing, do not cover the scans, or a TF chain cannot be resolved."""
 
 
+class CloudError(SgprError):
+    """The clouds hold no usable points (all NaN, out of range, or empty)."""
+
+
 class LabelError(SgprError):
     """Labels are missing or do not match the cloud (count, stamp, field type)."""
 

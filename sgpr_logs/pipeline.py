@@ -157,6 +157,8 @@ class Keyframes:
     graphs: list[Any] = field(default_factory=list)
     points: list[int] = field(default_factory=list)
     embeddings: list[np.ndarray] = field(default_factory=list)
+    usable: np.ndarray | None = None  # (N,) bool: graphs with nodes, the only ones matched
+    gt_source: str | None = None  # the log's ground truth (topic or file), None when it has none
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
@@ -296,11 +298,15 @@ def input_mcap_path(path: Path) -> Path:
 def _collect_keyframes(
     path: Path, cfg: DetectConfig, stages: Stages, model, timer: _Timer, progress: Progress
 ) -> tuple[Keyframes, str, str]:
-    """Stream the log once; keep graph, embedding, pose and stamp per keyframe."""
+    """Stream the log once; keep graph, embedding, pose and stamp per keyframe, then check what
+    the log gave (`keyframe_checks`: stamps, motion, empty graphs)."""
+    from sgpr_logs import keyframe_checks as checks
+
     with timer("read"):
         the_log = stages.open_log(path, cfg.read)
     total = _scan_count(the_log)
     cloud_topic = _role(the_log, "cloud_topic") or "the cloud topic"
+    motion, label_samples = checks.Motion(), []
     fixed_frame = "map"
     is_kf = stages.keyframer(cfg)
     graph_of = stages.build_graph(cfg)
@@ -326,7 +332,7 @@ def _collect_keyframes(
 
     def collect(limit: int) -> None:
         while len(inflight) > limit:
-            (stamp, scan_index, pose, gt_pose, points), job = inflight.popleft()
+            (stamp, scan_index, pose, gt_pose, points, sample), job = inflight.popleft()
             graph, seconds = job if pool is None else job.result()
             timer.seconds["graphs"] += seconds
             kfs.stamps_ns.append(stamp)
@@ -335,6 +341,8 @@ def _collect_keyframes(
             kfs.gt_poses.append(gt_pose)
             kfs.graphs.append(graph)
             kfs.points.append(points)
+            if len(label_samples) < checks.MAX_SAMPLED_KEYFRAMES:
+                label_samples.append(sample)
             pending.append(graph)
             if len(pending) >= EMBED_BATCH:
                 flush()
@@ -348,6 +356,7 @@ def _collect_keyframes(
         n_scans += 1
         progress.advance("read")
         t0 = time.perf_counter()
+        motion.observe(stamp_ns, pose)
         kept = is_kf(stamp_ns, pose, index)
         timer.seconds["keyframes"] += time.perf_counter() - t0
         return kept
@@ -377,6 +386,7 @@ def _collect_keyframes(
                 np.asarray(ps.pose, dtype=np.float64),
                 None if ps.gt_pose is None else np.asarray(ps.gt_pose, dtype=np.float64),
                 int(scan.num_points),
+                checks.label_sample(scan.labels),
             )
             if pool is None:
                 inflight.append((record, _timed_graph(graph_of, scan.xyz, scan.labels)))
@@ -400,7 +410,36 @@ def _collect_keyframes(
             topic=cloud_topic,
             option="--pose-topic or --pose-file",
         )
+    roles = _role_object(the_log)
+    pose_source, pose_option = checks.pose_description(roles)
+    ctx = checks.Context(
+        path,
+        cloud_topic,
+        pose_source,
+        pose_option,
+        str(cfg.read.get("stamp_source", "header")),
+        cfg.label_map,
+        str(cfg.read.get("label_field", "label")),
+        {
+            "--keyframe-distance": cfg.keyframe_distance_m,
+            "--keyframe-angle": cfg.keyframe_angle_deg,
+            "--keyframe-time": cfg.keyframe_time_s,
+        },
+    )
+    checks.check_motion(motion, len(kfs), ctx)
+    kfs.usable = checks.check_graphs(np.asarray([len(g.classes) for g in kfs.graphs]), label_samples, ctx)
+    kfs.gt_source = _gt_description(roles)
     return kfs, fixed_frame, cloud_topic
+
+
+def _no_evaluation_reason(gt_source: str | None, n_gt: int, n: int) -> str:
+    if gt_source is None and n_gt == 0:
+        return "no ground truth in the log: pass --gt-topic or --gt-file for the evaluation report"
+    where = gt_source or "the ground truth"
+    return (
+        f"no evaluation: {where} covers {n_gt} of the {n} keyframes; pass a --gt-file (or --gt-topic) "
+        "that covers the whole drive"
+    )
 
 
 def _timed_graph(graph_of, xyz: np.ndarray, labels: np.ndarray) -> tuple[Any, float]:
@@ -506,6 +545,23 @@ def _scan_count(the_log) -> int | None:
         return None
 
 
+def _role_object(the_log):
+    try:
+        return the_log.roles
+    except Exception:  # a fake log, or roles that failed: the messages then stay generic
+        return None
+
+
+def _gt_description(roles) -> str | None:
+    """The ground truth the log's roles name ("/gt/odom", "the file gt.txt"), None for none."""
+    source = getattr(roles, "gt_source", None)
+    if source == "topic":
+        return getattr(roles, "gt_topic", None) or "the ground-truth topic"
+    if source == "file":
+        return f"the file {getattr(roles, 'gt_file', '')}"
+    return None
+
+
 def _role(the_log, name: str) -> str | None:
     try:
         return getattr(the_log.roles, name, None)
@@ -543,9 +599,10 @@ def _search(
     pairs=None,
     progress: Progress | None = None,
     k: int | None = None,
+    usable: np.ndarray | None = None,
 ) -> Matches:
     """Top-k (default `cfg.top_k`) per query over all blocks; feeds the pair-protocol accumulator
-    on the way."""
+    on the way. Keyframes not `usable` (graphs without nodes) are neither queries nor matches."""
     progress = progress or NoProgress()
     k = cfg.top_k if k is None else k
     gap = cfg.time_window_s if pairs is None else min(cfg.time_window_s, cfg.pair_time_gap_s)
@@ -561,6 +618,8 @@ def _search(
             progress.advance("score", len(rows))
             current = int(rows[0])
         mask = eligible_mask(rows, cols, stamps, travelled, cfg.time_window_s, cfg.distance_window_m)
+        if usable is not None:
+            mask &= usable[rows][:, None] & usable[cols][None, :]
         row_parts.append(top_k_block(rows, cols, S, mask, k))
         if pairs is not None:
             pairs.add_block(rows, cols, S)
@@ -762,7 +821,7 @@ def run_detection(
     verify = cfg.geometry_check and cfg.verify_top_k > 0
     with timer("score"):
         k = max(cfg.top_k, cfg.verify_top_k) if verify else cfg.top_k
-        matches = _search(model, E, stamps, travelled, cfg, pairs, progress, k=k)
+        matches = _search(model, E, stamps, travelled, cfg, pairs, progress, k=k, usable=kfs.usable)
     sgpr_best = matches.best_per_query(n)
     verified_best = None
     with timer("geometry"):
@@ -784,6 +843,8 @@ def run_detection(
             ok, pose, inliers, residual = _geometry(rows, kfs, cfg, progress)
         table = decide(rows, cfg.threshold, travelled, cfg.nms_radius_m, ok)
     candidates = _candidate_frame(table, stamps, pose, inliers, residual)
+    if gt is None:  # why there is no evaluation, for the CLI to say (and API users to read)
+        candidates.attrs["no_evaluation"] = _no_evaluation_reason(kfs.gt_source, n_gt, n)
     keyframes = kfs.frame()
     if verified_best is not None:
         # Each query's best match after the check, so `evaluate` can redo the verified protocol.
@@ -1025,7 +1086,8 @@ def evaluate_results(
     if model is None:
         model = _real_load_model(cfg)
     pairs = PairAccumulator(gt[:, :3, 3], stamps, window)
-    matches = _search(model, E, stamps, travelled, cfg, pairs)
+    usable = keyframes["nodes"].to_numpy() > 0 if "nodes" in keyframes.columns else None
+    matches = _search(model, E, stamps, travelled, cfg, pairs, usable=usable)  # as detect searched
     best, best_score = matches.best_per_query(len(E))
     verified = None
     if {"verified_match", "verified_confidence"} <= set(keyframes.columns):

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sgpr_logs.errors import PoseError
+from sgpr_logs.errors import CloudError, PoseError
 from sgpr_logs.records import PosedScan, PoseSample, Scan
 
 log = logging.getLogger(__name__)
@@ -524,12 +524,18 @@ class _Placer:
     def __init__(self, log_, inputs: _PoseInputs, keep: Keep | None) -> None:
         self.log_, self.inputs, self.keep = log_, inputs, keep
         self.skipped_pose = self.skipped_empty = self.missing_gt = self.posed = 0
+        self.clouds = self.yielded = 0
+        self.topic = ""
         self.first_skip: str | None = None
         self.frame = ""
 
     def place(self, head, decode: Callable[[], Scan | None]) -> Iterator[PosedScan]:
         """`head`: stamp_ns, frame_id, index and num_points of a cloud; `decode` gives its Scan."""
         self.frame = self.frame or head.frame_id
+        self.topic = (
+            self.topic or getattr(head, "topic", "") or getattr(getattr(head, "raw", None), "topic", "")
+        )
+        self.clouds += 1
         if head.num_points == 0:
             self.skipped_empty += 1
             return
@@ -561,6 +567,7 @@ class _Placer:
         extras = {"fixed_frame": pose_src.fixed_frame}  # type: ignore[union-attr]
         if gt_src is not None:
             extras["gt_frame"] = gt_src.fixed_frame
+        self.yielded += 1
         yield PosedScan(scan=scan, pose=pose, gt_pose=gt_pose, extras=extras)
 
     def finish(self) -> None:
@@ -569,12 +576,27 @@ class _Placer:
             self.inputs.pose_source(self.frame, final=True)  # the reason, when there is one
         if self.inputs.roles.gt_source == "topic":
             self.inputs.gt_source(final=True)
+        if self.yielded == 0 and self.skipped_empty and not self.skipped_pose:
+            from sgpr_logs.reader.pointcloud2 import MAX_COORD_M
+
+            raise CloudError(
+                f"none of the {self.clouds} clouds holds a valid point: all points of all clouds "
+                f"are NaN, inf or beyond {MAX_COORD_M:g} m (or the clouds have width x height 0); "
+                "nothing to build graphs from",
+                path=path,
+                topic=self.topic or None,
+                option="--cloud-topic (the LiDAR's cloud, with fields x, y, z)",
+            )
         pose_src = self.inputs.pose_source(self.frame)
         if self.skipped_pose:
             name = pose_src.name if pose_src is not None else "the pose source"
             log.warning("%s: %d scans skipped: outside the time range of %s", path, self.skipped_pose, name)
         if self.skipped_empty:
-            log.warning("%s: %d empty clouds skipped", path, self.skipped_empty)
+            log.warning(
+                "%s: %d empty clouds skipped (no point, or every point NaN, inf or out of range)",
+                path,
+                self.skipped_empty,
+            )
         gt_src = self.inputs.gt_source()
         if self.missing_gt and gt_src is not None:
             log.warning(

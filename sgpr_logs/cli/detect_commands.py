@@ -292,7 +292,7 @@ def detect(
         result = run_detection(log, config, output, progress=bars, **overrides)
     Console().print(_summary_table(result.summary, result.evaluation))
     if result.evaluation is None:
-        console.print("no ground truth in the log: pass --gt-topic or --gt-file for the evaluation report")
+        console.print(result.candidates.attrs.get("no_evaluation", "no evaluation report"))
 
 
 @app.command()
