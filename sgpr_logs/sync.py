@@ -581,7 +581,7 @@ class _Placer:
 
             raise CloudError(
                 f"none of the {self.clouds} clouds holds a valid point: all points of all clouds "
-                f"are NaN, inf or beyond {MAX_COORD_M:g} m (or the clouds have width x height 0); "
+                f"are NaN, inf or farther than {MAX_COORD_M:g} m (or the clouds have width x height 0); "
                 "nothing to build graphs from; is --cloud-topic the LiDAR's cloud (fields x, y, z)?",
                 path=path,
                 topic=self.topic or None,

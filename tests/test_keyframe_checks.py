@@ -99,7 +99,11 @@ def test_clouds_of_nan_are_an_error(tmp_path):
 
     text = _error(CloudError, _log(tmp_path, "nan.mcap", cloud=nan))
     assert "topic /lidar/points" in text and "none of the 12 clouds holds a valid point" in text
-    assert "NaN, inf or beyond 10000 m" in text and "is --cloud-topic the LiDAR" in text and "(use --cloud-topic)" in text
+    assert (
+        "NaN, inf or farther than 10000 m" in text
+        and "is --cloud-topic the LiDAR" in text
+        and "(use --cloud-topic)" in text
+    )
 
 
 def test_fewer_than_two_keyframes_is_an_error_not_an_empty_results_folder(tmp_path, capsys):

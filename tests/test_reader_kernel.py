@@ -60,7 +60,7 @@ def _columns(n: int, rng: np.random.Generator, label_dtype=None) -> dict[str, np
     xyz[(bad >= 0.09) & (bad < 0.10), 1] = -0.0
     xyz[(bad >= 0.10) & (bad < 0.11), 0] = 1e38  # finite, absurd: dropped and counted by both
     xyz[(bad >= 0.11) & (bad < 0.12), 2] = -2e4  # beyond MAX_COORD_M
-    xyz[(bad >= 0.12) & (bad < 0.13), 1] = -1e4  # on the bound: kept
+    xyz[(bad >= 0.12) & (bad < 0.13)] = [0, -1e4, 0]  # on the bound: kept
     cols = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
     if label_dtype is not None:
         info = np.iinfo(label_dtype)
@@ -91,9 +91,8 @@ def test_same_rows_as_numpy_on_every_layout(monkeypatch, calls, layout, label_dt
     want = _numpy_decode(monkeypatch, msg)
     _assert_same(got, want)
     assert 0 < got.dropped < 5000
-    absurd = np.isfinite(np.c_[cols["x"], cols["y"], cols["z"]]).all(1) & (
-        np.abs(np.c_[cols["x"], cols["y"], cols["z"]]).max(1) > 1e4
-    )
+    xyz = np.c_[cols["x"], cols["y"], cols["z"]].astype(np.float64)
+    absurd = np.isfinite(xyz).all(1) & (np.linalg.norm(np.where(np.isfinite(xyz), xyz, 0), axis=1) > 1e4)
     assert got.out_of_range == int(absurd.sum()) > 0
     assert (np.abs(got.xyz) <= 1e4).all() and (got.xyz == -1e4).any()
 
@@ -163,7 +162,7 @@ def test_numpy_path_without_numba(monkeypatch):
     cols = _columns(50, np.random.default_rng(6), np.uint32)
     out = decode_pointcloud2(cloud_msg(1, "f", cols))
     assert pointcloud2._KERNEL is None
-    keep = np.abs(np.c_[cols["x"], cols["y"], cols["z"]]).max(1) <= 1e4  # NaN compares False
+    keep = np.linalg.norm(np.c_[cols["x"], cols["y"], cols["z"]].astype(np.float64), axis=1) <= 1e4  # not NaN
     np.testing.assert_array_equal(out.labels, cols["label"][keep])
 
 

@@ -175,9 +175,9 @@ def test_absurd_coordinates_warn_once_per_topic_with_the_count(tmp_path, caplog)
     with caplog.at_level(logging.WARNING), open_log(path, ReadOptions()) as log:
         scans = list(log.scans())
     assert all(s.num_points == int((~bad).sum()) for s in scans)
-    lines = [r.getMessage() for r in caplog.records if "beyond" in r.getMessage()]
+    lines = [r.getMessage() for r in caplog.records if "farther than" in r.getMessage()]
     assert len(lines) == 1
-    assert f"{far} points with a coordinate beyond 10000 m" in lines[0] and "/lidar/points" in lines[0]
+    assert f"{far} points farther than 10000 m from the sensor" in lines[0] and "/lidar/points" in lines[0]
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")

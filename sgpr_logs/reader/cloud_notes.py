@@ -40,7 +40,7 @@ class CloudNotes:
             )
         if cloud.out_of_range and self._first(topic, "range"):
             log.warning(
-                "%s: %s cloud %d: %d points with a coordinate beyond %g m dropped as invalid, like NaN "
+                "%s: %s cloud %d: %d points farther than %g m from the sensor dropped as invalid, like NaN "
                 "points (no LiDAR return lies that far: a driver's garbage or no-return value; a "
                 "cloud in a georeferenced frame is not supported) (warned once per topic)",
                 self.path,

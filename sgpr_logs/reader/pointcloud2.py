@@ -31,10 +31,11 @@ DATATYPE_NAMES: dict[int, str] = {
 }
 DEFAULT_LABEL_FIELD = "label"
 BLOCK = 4096  # points per block: 128 KB of 32-byte points, within L2
-# A coordinate beyond this (metres, either sign) is not a LiDAR return: the longest-range sensors
-# reach about 1 km, so 10 km leaves an order of magnitude for clouds in a local map frame, while
-# squares and sums of such values stay far inside float32. Rows beyond it are dropped like NaN rows
-# (and counted: a driver writing 1e38 or garbage should be seen, not clustered into the graphs).
+# A point farther than this (metres) from the cloud's origin is not a LiDAR return: the
+# longest-range sensors reach about 1 km, so 10 km leaves an order of magnitude for clouds in a
+# local map frame, while squares and sums of such values stay far inside float32. Rows beyond it
+# are dropped like NaN rows (and counted: a driver writing 1e38 or garbage should be seen, not
+# clustered into the graphs).
 MAX_COORD_M = 1e4
 _UNSET = object()
 _KERNEL: object = _UNSET  # the pointcloud2_kernel module, None without numba; imported on first use
@@ -54,8 +55,8 @@ class CloudField:
 
 @dataclass(frozen=True)
 class DecodedCloud:
-    """xyz float32 (N, 3) and labels (N,) uint32 or None, valid rows only (every coordinate within
-    MAX_COORD_M); `dropped` rows were not, `out_of_range` of them finite but beyond the bound.
+    """xyz float32 (N, 3) and labels (N,) uint32 or None, valid rows only (within MAX_COORD_M of the
+    origin); `dropped` rows were not, `out_of_range` of them finite but beyond the bound.
     `extra_bytes`: bytes of `data` past what the layout describes (ignored)."""
 
     xyz: np.ndarray
@@ -207,14 +208,15 @@ def _labels_of(records: np.ndarray, name: str) -> np.ndarray:
 def _valid_rows(
     src: np.ndarray, raw_f4: bool, lab_src: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray | None, int]:
-    """float32 (K, 3) rows of `src` whose coordinates all lie within MAX_COORD_M, the uint32
-    labels of the same rows, and how many finite rows were dropped for lying beyond it."""
+    """float32 (K, 3) rows of `src` within MAX_COORD_M of the origin, the uint32 labels of the
+    same rows, and how many finite rows were dropped for lying beyond it."""
     n = src.shape[0]
     # Block by block (BLOCK points stay in L2 while each is gathered, checked and compacted) into
     # preallocated outputs: every point is read from the message once and written once, and a
-    # block without bad rows (nearly all of them) is not compacted at all. NaN propagates through
-    # the largest |coordinate| of a row and compares False, so one test finds every bad row.
-    limit = np.float32(MAX_COORD_M)
+    # block without bad rows (nearly all of them) is not compacted at all. NaN and inf propagate
+    # through x*x + y*y + z*z (so do squares that overflow, |coordinate| > 1.8e19) and compare
+    # False, so one test finds every bad row; the kernel runs the same float32 arithmetic.
+    limit2 = np.float32(MAX_COORD_M) * np.float32(MAX_COORD_M)
     far = 0
     rows = np.empty((n, 3), dtype=np.float32)
     flat = rows.view("V12").reshape(n)  # one 12-byte item per row: boolean indexing is fast on it
@@ -222,7 +224,8 @@ def _valid_rows(
     out_labels = np.empty(n, dtype=np.uint32) if lab_src is not None else None
     total = np.empty(min(n, BLOCK), dtype=np.float32)
     finite = np.empty(min(n, BLOCK), dtype=bool)
-    absolute = np.empty((min(n, BLOCK), 3), dtype=np.float32)
+    square = np.empty((min(n, BLOCK), 3), dtype=np.float32)
+    beyond = np.empty(min(n, BLOCK), dtype=bool)
     kept = 0
     with np.errstate(invalid="ignore", over="ignore"):
         for start in range(0, n, BLOCK):
@@ -230,18 +233,20 @@ def _valid_rows(
             m = stop - start
             dst[kept : kept + m] = src[start:stop]  # gathers (and converts) into place
             block = rows[kept : kept + m]
-            s, ok, a = total[:m], finite[:m], absolute[:m]
-            np.abs(block, out=a)
-            np.maximum(a[:, 0], a[:, 1], out=s)
-            np.maximum(s, a[:, 2], out=s)
-            np.less_equal(s, limit, out=ok)
+            s, ok, sq = total[:m], finite[:m], square[:m]
+            np.multiply(block, block, out=sq)
+            np.add(sq[:, 0], sq[:, 1], out=s)
+            np.add(s, sq[:, 2], out=s)
+            np.less_equal(s, limit2, out=ok)
             if ok.all():
                 if out_labels is not None:
                     out_labels[kept : kept + m] = lab_src[start:stop]
                 kept += m
                 continue
             good = int(np.count_nonzero(ok))
-            far += int(np.count_nonzero(np.isfinite(s))) - good
+            np.greater(s, limit2, out=beyond[:m])  # far or inf rows (NaN ones are neither)
+            if beyond[:m].any():
+                far += int(np.count_nonzero(np.isfinite(block[beyond[:m]]).all(axis=1)))
             flat[kept : kept + good] = flat[kept : kept + m][ok]  # the right side is a copy first
             if out_labels is not None:
                 out_labels[kept : kept + good] = lab_src[start:stop][ok]
@@ -318,7 +323,7 @@ def decode_pointcloud2(
     labels: np.ndarray | None = None,
 ) -> DecodedCloud:
     """Valid xyz rows and their labels: from `label_field` when the cloud has it, or `labels`
-    given per raw point (a label topic); rows with a NaN, inf or a coordinate beyond MAX_COORD_M
+    given per raw point (a label topic); rows with a NaN, inf or farther than MAX_COORD_M
     are dropped from both."""
     by_name: dict[str, CloudField] = {}
     for f in cloud_fields(msg):

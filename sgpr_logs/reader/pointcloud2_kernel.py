@@ -1,9 +1,9 @@
 """One compiled pass over the points of the common PointCloud2 layout (numba).
 
 Little-endian float32 x, y, z at any offsets and an optional integer label (1, 2 or 4 bytes, or
-one uint32 per point from a label topic): each point is read once, its row kept when every
-coordinate is within `pointcloud2.MAX_COORD_M` (NaN and inf are not: the numpy path's test) and
-written compacted; finite rows beyond the bound are counted, for the reader's warning. numpy needs a
+one uint32 per point from a label topic): each point is read once, its row kept when it lies
+within `pointcloud2.MAX_COORD_M` of the origin (x*x + y*y + z*z in float32, the numpy path's test;
+NaN and inf never are) and written compacted; finite rows beyond are counted, for the warning. numpy needs a
 pass per column plus the mask and the compaction, several times a memcpy of the points; this loop
 costs less than one. Imported on first decode, not with the reader, because numba's import is slow;
 the numpy path in `pointcloud2` covers every other layout and machines without numba.
@@ -61,7 +61,9 @@ def _prefetch(typingctx, data, pos):
     return types.none(data, pos), codegen
 
 
-def _decode(data, n, step, ox, oy, oz, ol, mode, external, limit, xyz, labels):  # pragma: no cover - compiled
+def _decode(
+    data, n, step, ox, oy, oz, ol, mode, external, limit2, xyz, labels
+):  # pragma: no cover - compiled
     kept = 0
     far = 0
     inf = np.float32(np.inf)
@@ -89,10 +91,14 @@ def _decode(data, n, step, ox, oy, oz, ol, mode, external, limit, xyz, labels): 
             labels[kept] = np.uint32(np.int32(_load(data, p + ol, np.int8)) & 0xFFFFFFFF)
         elif mode == EXTERNAL:
             labels[kept] = external[i]
-        ax, ay, az = abs(x), abs(y), abs(z)
-        inside = (ax <= limit) & (ay <= limit) & (az <= limit)  # False for NaN
-        kept += inside
-        far += (not inside) & (ax < inf) & (ay < inf) & (az < inf)
+        # The numpy path's test in the same float32 arithmetic: NaN, inf and squares that
+        # overflow all compare False. Counting the finite rows beyond in this branch costs about
+        # a third more than the finite test alone did (measured: a branchless count, or a second
+        # pass over clouds with dropped rows, cost more).
+        if ((x * x + y * y) + z * z) <= limit2:
+            kept += 1
+        elif abs(x) < inf and abs(y) < inf and abs(z) < inf:
+            far += 1
         p += step
     return kept, far
 
@@ -121,8 +127,8 @@ def decode_points(
     limit: float,
 ) -> tuple[np.ndarray, np.ndarray | None, int] | None:
     """Valid xyz float32 (K, 3), uint32 labels (K,) or None, and the count of finite rows dropped
-    for a coordinate beyond `limit`; or None when the kernel cannot run (numba failed to compile
-    or cache here; the caller then decodes with numpy).
+    for lying farther than `limit` from the origin; or None when the kernel cannot run (numba
+    failed to compile or cache here; the caller then decodes with numpy).
 
     The caller guarantees the layout: `data` C-contiguous uint8 of at least n * step bytes, every
     field inside the point, `external` uint32 (n,) for EXTERNAL. The loop does no bounds checks."""
@@ -133,6 +139,7 @@ def decode_points(
     labels = np.empty(n, dtype=np.uint32) if mode != NO_LABEL else _NO_EXTERNAL
     ext = external if external is not None else _NO_EXTERNAL
     try:
+        limit2 = np.float32(limit) * np.float32(limit)
         kept, far = _kernel(
             data,
             n,
@@ -143,7 +150,7 @@ def decode_points(
             label_offset,
             mode,
             ext,
-            np.float32(limit),
+            limit2,
             xyz,
             labels,
         )
