@@ -283,3 +283,11 @@ def test_motion_tracks_distance_angle_and_stamps():
     R[:2, :2] = [[0, -1], [1, 0]]  # 90 degrees
     m.observe(6, R)
     assert not m.still and not m.same_stamp and m.max_angle_rad == pytest.approx(np.pi / 2)
+
+
+def test_a_wrong_is_bigendian_flag_is_named(tmp_path):
+    flipped = _log(
+        tmp_path, "be.mcap", n_scans=20, cloud=lambda m, i: dataclasses.replace(m, is_bigendian=True)
+    )
+    text = _error(LabelError, flipped)
+    assert "keyframe graphs have no nodes" in text and "is the cloud's is_bigendian flag wrong?" in text
