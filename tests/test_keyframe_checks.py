@@ -291,3 +291,20 @@ def test_a_wrong_is_bigendian_flag_is_named(tmp_path):
     )
     text = _error(LabelError, flipped)
     assert "keyframe graphs have no nodes" in text and "is the cloud's is_bigendian flag wrong?" in text
+
+
+def test_cli_says_why_there_is_no_evaluation(tmp_path, capsys):
+    from sgpr_logs.cli import main
+
+    half = T0 + 600_000_000  # ground truth for the first half of the drive only
+    log = _log(
+        tmp_path, "halfgt.mcap", keep=lambda m: m.topic != "/ground_truth/odom" or m.log_time_ns < half
+    )
+    try:
+        main(["detect", str(log), "-o", str(tmp_path / "out")])
+    except SystemExit as done:
+        assert done.code in (0, None)
+    captured = capsys.readouterr()
+    err = " ".join(captured.err.split())  # rich wraps long lines
+    assert "no ground truth" not in err + captured.out and "not evaluated" in captured.out
+    assert "no evaluation: /ground_truth/odom covers" in err and "--gt-file" in err

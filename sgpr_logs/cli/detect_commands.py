@@ -97,7 +97,7 @@ def _summary_table(summary: dict, evaluation: dict | None):
         if acc:
             table.add_row("accepted true / false", f"{acc['true_positives']} / {acc['false_positives']}")
     else:
-        table.add_row("F1-max", "no ground truth")
+        table.add_row("F1-max", "not evaluated")  # why: the line printed below the table
     if summary.get("output_dir"):
         table.add_row("results", summary["output_dir"])
     return table
