@@ -103,7 +103,7 @@ def _summary_table(summary: dict, evaluation: dict | None):
         if acc:
             table.add_row("accepted true / false", f"{acc['true_positives']} / {acc['false_positives']}")
     else:
-        table.add_row("F1-max", "no ground truth")
+        table.add_row("F1-max", "not evaluated")  # why: the line printed below the table
     if summary.get("ground_truth"):
         table.add_row("ground truth", summary["ground_truth"]["text"])
     if summary.get("output_dir"):
@@ -329,9 +329,7 @@ def detect(
         console = status_console()
         console.print(_summary_table(result.summary, result.evaluation))
         if result.evaluation is None:
-            console.print(
-                "no ground truth in the log: pass --gt-topic or --gt-file for the evaluation report"
-            )
+            console.print(result.candidates.attrs.get("no_evaluation", "no evaluation report"))
     if json_summary:
         print_json({**result.summary, "evaluation": result.evaluation})
 
