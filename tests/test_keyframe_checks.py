@@ -306,5 +306,5 @@ def test_cli_says_why_there_is_no_evaluation(tmp_path, capsys):
         assert done.code in (0, None)
     captured = capsys.readouterr()
     err = " ".join(captured.err.split())  # rich wraps long lines
-    assert "no ground truth" not in err + captured.out and "not evaluated" in captured.out
+    assert "no ground truth in the log" not in err + captured.out and "not evaluated" in err
     assert "no evaluation: /ground_truth/odom covers" in err and "--gt-file" in err

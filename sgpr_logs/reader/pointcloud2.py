@@ -9,7 +9,6 @@ covers every datatype, padding and unaligned packing; no per-point Python work. 
 from __future__ import annotations
 
 import itertools
-import logging
 import sys
 from dataclasses import dataclass
 
