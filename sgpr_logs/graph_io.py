@@ -11,7 +11,8 @@ Our form: `{"format": "sgpr-logs-graph", "version": 1, "classes", "centroids", "
 "ground_height", "gravity_rotation", "stamp_ns", "pose"}` with `null` for unknown values.
 
 Files are written to a temporary name and renamed, so a crash never leaves a half-written graph.
-`write_keyframe_graphs` writes a folder of them, one per keyframe, with an index CSV.
+`write_keyframe_graphs` writes a folder of them, one per keyframe, with an index CSV, as one unit
+(`writers.results_dir`: staged beside, swapped in whole, with a manifest).
 """
 
 from __future__ import annotations
@@ -20,8 +21,6 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 from sgpr_logs.errors import LabelError, SgprError
 from sgpr_logs.records import PosedScan
 from sgpr_logs.semantic_graph import SemanticGraph
+from sgpr_logs.writers.atomic_files import write_text_atomic
 
 FORMAT_NAME = "sgpr-logs-graph"
 FORMAT_VERSION = 1
@@ -164,26 +164,6 @@ def write_graph(path: str | Path, graph: SemanticGraph, fmt: GraphFormat = "auth
     return path
 
 
-def _umask() -> int:
-    mask = os.umask(0)  # reading the umask means setting it; put it straight back
-    os.umask(mask)
-    return mask
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` via a temporary file in the same folder and an atomic rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would have given
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 INDEX_NAME = "index.csv"
 INDEX_COLUMNS: tuple[str, ...] = ("keyframe", "stamp_ns", "file", "node_count", "scan_index")
 
@@ -211,15 +191,26 @@ def write_keyframe_graphs(
     fmt: GraphFormat = "authors",
     progress: Callable[[int], None] | None = None,
     source: str | Path | None = None,
+    inputs: Iterable[str | Path | None] = (),
+    option: str = "-o/--output",
 ) -> GraphFolder:
     """One graph file per keyframe of a posed-scan stream, plus `index.csv`; clouds are dropped.
 
     `is_keyframe(ps)` decides (a `Keyframer`); its truthy result may carry `.index` (the keyframe
     index), else keyframes are counted here. `graph_of(xyz, labels)` builds the graph. The index
-    is written last, so a folder with an index is complete. `source` (the log) names errors.
+    is written last. `source` (the log) names errors. The folder is checked and staged before the
+    first scan (`results_dir.stage_results`: it must not hold `source` or `inputs`, nor files not
+    ours; OutputError naming `option`) and replaces the previous one whole at the end.
     """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    from sgpr_logs.writers.results_dir import stage_results
+
+    with stage_results(folder, "graphs", [source, *inputs], option) as staged:  # "" is refused there
+        rows, n_scans = _write_graphs(scans, staged.path, is_keyframe, graph_of, fmt, progress, source)
+        staged.commit()
+    return GraphFolder(Path(folder), Path(folder) / INDEX_NAME, len(rows), n_scans)
+
+
+def _write_graphs(scans, folder: Path, is_keyframe, graph_of, fmt, progress, source) -> tuple[list, int]:
     rows: list[tuple] = []
     n_scans = 0
     for ps in scans:
@@ -246,6 +237,5 @@ def write_keyframe_graphs(
     writer = csv.writer(text, lineterminator="\n")
     writer.writerow(INDEX_COLUMNS)
     writer.writerows(rows)
-    index_path = folder / INDEX_NAME
-    write_text_atomic(index_path, text.getvalue())
-    return GraphFolder(folder, index_path, len(rows), n_scans)
+    write_text_atomic(folder / INDEX_NAME, text.getvalue())
+    return rows, n_scans

@@ -716,19 +716,46 @@ def run_detection(
     stages: Stages | None = None,
     **overrides: Any,
 ) -> DetectionResult:
-    """The whole run; `detect` returns only its candidate table."""
-    from sgpr_logs.config import dump_config
-    from sgpr_logs.evaluation import PairAccumulator, Window, evaluate, headline_f1
+    """The whole run; `detect` returns only its candidate table.
+
+    With `write`, the results folder is checked and staged before any work and swapped in whole at
+    the end (`writers.results_dir`): an error or interrupt anywhere leaves the previous results.
+    """
+    from sgpr_logs.writers.results_dir import detect_inputs, stage_results
 
     path = Path(path)
     cfg = resolve_config(config, overrides)
-    progress = progress or NoProgress()
-    stages = stages or Stages()
-    timer = _Timer()
     if not path.exists():
         raise SgprError("log not found", path=path)
     out_dir = Path(output_dir) if output_dir is not None else default_output_dir(path)
     input_mcap = input_mcap_path(path) if cfg.with_input else None
+    if not write:
+        return _run_detection(path, cfg, out_dir, None, input_mcap, progress, stages)
+    target = out_dir if output_dir is None else output_dir  # "" is refused there, not taken as "."
+    with stage_results(target, "detect", detect_inputs(path, cfg, config), "-o/--output") as staged:
+        result = _run_detection(path, cfg, out_dir, staged.path, input_mcap, progress, stages)
+        staged.commit()
+    result.files = [out_dir / f.relative_to(staged.path) for f in result.files]
+    return result
+
+
+def _run_detection(
+    path: Path,
+    cfg: DetectConfig,
+    out_dir: Path,
+    stage_dir: Path | None,
+    input_mcap: Path | None,
+    progress: Progress | None,
+    stages: Stages | None,
+) -> DetectionResult:
+    """`run_detection` once the output is staged: files go to `stage_dir` (None: nothing written)."""
+    from sgpr_logs.config import dump_config
+    from sgpr_logs.evaluation import PairAccumulator, Window, evaluate, headline_f1
+
+    progress = progress or NoProgress()
+    stages = stages or Stages()
+    timer = _Timer()
+    write = stage_dir is not None
 
     with timer("model"):
         model = stages.load_model(cfg)
@@ -814,7 +841,7 @@ def run_detection(
     if write:
         with timer("write"):
             files = _write_outputs(
-                out_dir,
+                stage_dir,
                 cfg,
                 candidates,
                 keyframes,
@@ -831,7 +858,7 @@ def run_detection(
             )
         if report is not None:
             with timer("evaluate"):
-                files += report.write(out_dir / "evaluation", cfg.threshold)
+                files += report.write(stage_dir / "evaluation", cfg.threshold)
 
     summary = {
         "log": str(path),
@@ -844,18 +871,15 @@ def run_detection(
         "log_duration_s": float((stamps[-1] - stamps[0]) * 1e-9) if n else 0.0,
     }
     if write:
-        from sgpr_logs.writers.atomic_files import atomic_write
+        from sgpr_logs.writers.results_dir import write_json
 
-        with atomic_write(out_dir / "run.json", "w") as f:
-            json.dump({**summary, "versions": versions()}, f, indent=2, sort_keys=True)
-            f.write("\n")
-        files.append(out_dir / "run.json")
+        files.append(write_json(stage_dir / "run.json", {**summary, "versions": versions()}))
     candidates.attrs["summary"] = summary
     return DetectionResult(candidates, keyframes, summary, out_dir if write else None, files, evaluation)
 
 
 def _write_outputs(
-    out_dir: Path,
+    out_dir: Path,  # the staged folder
     cfg: DetectConfig,
     candidates: pd.DataFrame,
     keyframes: pd.DataFrame,
@@ -1002,6 +1026,10 @@ def evaluate_results(
             path=d,
             option="RESULTS_DIR written by `sgpr-logs detect`",
         )
+    if write:
+        from sgpr_logs.writers.results_dir import check_output
+
+        check_output(d, "detect", [gt_file], "RESULTS_DIR")  # before the work, and again at the end
     cfg = load_config(d / "config.yaml")
     keyframes = pd.read_csv(d / "keyframes.csv")
     if gt_file is not None:
@@ -1047,5 +1075,10 @@ def evaluate_results(
         verified=verified,
     )
     if write:
-        report.write(d / "evaluation", cfg.threshold)
+        from sgpr_logs.writers.results_dir import stage_results
+
+        with stage_results(d, "detect", [gt_file], "RESULTS_DIR") as staged:
+            staged.keep_from_final(lambda f: not f.startswith("evaluation/"))
+            report.write(staged.path / "evaluation", cfg.threshold)
+            staged.commit({"evaluated": {"gt_file": None if gt_file is None else str(gt_file)}})
     return report.summary

@@ -107,8 +107,13 @@ def _summary_table(summary: dict, evaluation: dict | None):
 def detect(
     log: Annotated[Path, typer.Argument(help="The log: .mcap, ROS 1 .bag, or a ROS 2 bag folder.")],
     output: Annotated[
-        Optional[Path],  # noqa: UP045 (typer reads the annotation at runtime)
-        typer.Option("--output", "-o", help="Results folder (default: <log stem>.sgpr/ beside the log)."),
+        Optional[str],  # noqa: UP045 (typer reads the annotation at runtime; str so "" stays "")
+        typer.Option(
+            "--output",
+            "-o",
+            metavar="DIR",
+            help="Results folder, replaced whole (default: <log stem>.sgpr/ beside the log).",
+        ),
     ] = None,
     config: Annotated[
         Optional[Path],  # noqa: UP045

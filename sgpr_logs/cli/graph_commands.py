@@ -26,8 +26,13 @@ _GRAPHS = "Graphs"
 def graphs(
     log: Annotated[Path, typer.Argument(help="MCAP file, ROS 1 .bag or ROS 2 bag folder.")],
     output: Annotated[
-        Optional[Path],  # noqa: UP045 (typer reads the annotation at runtime)
-        typer.Option("--output", "-o", help="Folder for the graphs (default: <log stem>.sgpr/graphs/)."),
+        Optional[str],  # noqa: UP045 (typer reads the annotation at runtime; str so "" stays "")
+        typer.Option(
+            "--output",
+            "-o",
+            metavar="DIR",
+            help="Folder for the graphs, replaced whole (default: <log stem>.sgpr/graphs/).",
+        ),
     ] = None,
     keyframe_distance: Annotated[
         Optional[float],  # noqa: UP045
@@ -88,6 +93,7 @@ def graphs(
     from sgpr_logs.reader.options import read_options
     from sgpr_logs.semantic_graph import GraphConfig, build_graph
     from sgpr_logs.sync import posed_scans
+    from sgpr_logs.writers.results_dir import check_output
 
     if graph_format not in GRAPH_FORMATS:
         raise typer.BadParameter(f"must be one of {', '.join(GRAPH_FORMATS)}", param_hint="--format")
@@ -99,6 +105,8 @@ def graphs(
     labels = LabelMap.resolve(label_map)
     config = GraphConfig()
     folder = output if output is not None else log.parent / f"{log.stem}.sgpr" / "graphs"
+    inputs = [pose_file, gt_file, label_map if label_map and Path(label_map).is_file() else None]
+    check_output(folder, "graphs", [log, *inputs], "-o/--output")  # before opening the log
 
     opened = open_log(log, opts)
     placed = 0
@@ -118,6 +126,7 @@ def graphs(
         lambda xyz, lab: build_graph(xyz, lab, config, labels),
         fmt=graph_format,  # type: ignore[arg-type]
         source=log,
+        inputs=inputs,
     )
     if not quiet:
         typer.echo(f"{result.keyframes} graphs from {placed} scans in {result.folder} ({result.index.name})")
