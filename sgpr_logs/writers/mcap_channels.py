@@ -410,21 +410,24 @@ def _write(
         for t, topic, data in messages:
             yield t, 1, ("ours", topic, data)
 
+    def add_extras(items) -> None:
+        for what, r in items:
+            if what == "metadata":
+                writer.add_metadata(r.name, dict(r.metadata))
+            else:
+                writer.add_attachment(r.create_time, r.log_time, r.name, r.media_type, r.data)
+
     streams = [tagged_ours()]
     if input_mcap is not None:
-        from mcap.reader import make_reader
+        from sgpr_logs.writers.input_copy import InputRecords
 
-        src = open(input_mcap, "rb")  # noqa: SIM115 - closed below
-        reader = make_reader(src)
-        for meta in reader.iter_metadata():
-            writer.add_metadata(meta.name, dict(meta.metadata))
-        for att in reader.iter_attachments():
-            writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
+        src = InputRecords(input_mcap)  # a damaged log: what is readable, and a warning
+        add_extras(src.leading())
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
 
         def tagged_input():
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
+            for schema, channel, message in src.messages():
                 if channel.id not in channel_ids:
                     sid = 0
                     if schema is not None:
@@ -450,6 +453,8 @@ def _write(
                 writer.add_message(
                     cid, log_time=m.log_time, data=m.data, publish_time=m.publish_time, sequence=m.sequence
                 )
+        if input_mcap is not None:
+            add_extras(src.trailing())
         writer.add_metadata(METADATA_NAME, metadata)
         writer.finish()
     finally:
