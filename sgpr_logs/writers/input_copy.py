@@ -37,7 +37,7 @@ class InputRecords:
         try:
             from mcap.reader import make_reader
 
-            reader = make_reader(self._file)
+            reader = make_reader(self._file, validate_crcs=True)
             reader.get_summary()  # a truncated file fails here: footer or summary unreadable
             self._leading = [("metadata", m) for m in reader.iter_metadata()]
             self._leading += [("attachment", a) for a in reader.iter_attachments()]
