@@ -214,7 +214,7 @@ def test_interrupted_rerun_leaves_the_previous_results_intact(
     assert _siblings(out) == []
 
 
-def test_interrupt_between_the_two_renames_is_undone_by_the_next_run(
+def test_interrupted_swap_without_the_atomic_exchange_keeps_the_previous_results(
     log_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     import sgpr_logs.writers.results_dir as results_dir
@@ -225,17 +225,18 @@ def test_interrupt_between_the_two_renames_is_undone_by_the_next_run(
     monkeypatch.setattr(results_dir, "_exchange", None)  # where the atomic exchange is missing
     real_rename = os.rename
 
-    def die_on_the_second(src, dst):
+    def die_moving_the_new_in(src, dst):
         if Path(src).name.startswith(".o.tmp-"):
             raise KeyboardInterrupt
         real_rename(src, dst)
 
-    monkeypatch.setattr(results_dir.os, "rename", die_on_the_second)
+    monkeypatch.setattr(results_dir.os, "rename", die_moving_the_new_in)
     with pytest.raises(KeyboardInterrupt):
         run_detection(log_path, output_dir=out, stages=fake_stages(), threshold=0.95)
+    assert _snapshot(out) == before and _siblings(out) == []  # put back at once
     monkeypatch.setattr(results_dir.os, "rename", real_rename)
-    assert not out.exists() and len(_siblings(out)) == 1  # the old results set aside
-    # What the next run does first: the previous results come back under their name.
+    # Killed between the two renames: the next run finds the previous results back first.
+    real_rename(out, tmp_path / ".o.old-0123abcd")
     results_dir.remove_stale_siblings(out.resolve())
     assert _snapshot(out) == before and _siblings(out) == []
     run_detection(log_path, output_dir=out, stages=fake_stages(), threshold=0.95)  # the fallback swap

@@ -7,10 +7,12 @@ name, then swapped in, with a manifest that marks it ours and complete.
 
 Before any work `stage_results` refuses (OutputError, one line) an output that is an input or
 would replace one (a folder holding the log, its bag files, the ground truth, weights, config), an
-existing file, and an existing non-empty folder that is not ours: ours has a `manifest.json`
-naming every file in it (or is a results folder of an older sgpr-logs: a `run.json` of ours
-and only names we write). It then creates `.<name>.tmp-<8 hex>` beside the target with a marker
-`.sgpr-logs-partial` (pid and host), so an unwritable place fails at once, not after the run.
+existing file, and an existing non-empty folder that is not ours: ours has a manifest naming
+every file in it with its size (`manifest.json`; in a graphs folder `.sgpr-logs-manifest`, so
+that loaders taking every `*.json` there see graphs only), or is a folder of an older sgpr-logs
+(a `run.json` of ours and only names we write; graph files and `index.csv`). It then creates
+`.<name>.tmp-<8 hex>` beside the target with a marker `.sgpr-logs-partial` (pid and host), so an
+unwritable place fails at once, not after the run.
 
 `commit` writes the manifest, removes the marker, moves nested units of another kind the old
 folder holds (a `graphs/` folder written by `sgpr-logs graphs` into `<log>.sgpr/graphs/`) into
@@ -18,7 +20,8 @@ the new one, and swaps: on Linux one `renameat2(RENAME_EXCHANGE)`, elsewhere two
 away to `.<name>.old-<8 hex>`, new in). What a crash leaves at each point:
   - before the swap: the previous results untouched, plus a temporary sibling;
   - between the two renames (fallback only): no folder under the name, the previous results
-    under `.old-`; the next run renames them back before it starts;
+    under `.old-`; an exception there renames them back at once, and after a kill the next run
+    does before it starts;
   - after the swap: the new results, plus the old ones under a temporary sibling name;
   - while carrying nested units over (before the swap): the old folder without them, the new
     with them, both as above: a `graphs/` folder can be lost there and rewritten from the log.
@@ -355,7 +358,11 @@ class StagedFolder:
         else:
             old = _new_sibling(self.final, "old")
             os.rename(self.final, old)
-            os.rename(self.path, self.final)
+            try:
+                os.rename(self.path, self.final)
+            except BaseException:
+                os.rename(old, self.final)  # put the previous results back before giving up
+                raise
         fsync_dir(self.final.parent)
         shutil.rmtree(old, ignore_errors=True)
 
