@@ -69,6 +69,10 @@ def remove_stale_temporaries(target: Path) -> list[Path]:
     return removed
 
 
+def _in_staged_folder(folder: Path) -> bool:
+    return any((d / STAGING_MARKER).exists() for d in (folder, *list(folder.parents)[:2]))
+
+
 def _create_temporary(target: Path) -> Path:
     for _ in range(100):
         tmp = target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
@@ -86,15 +90,18 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
     """A temporary path to write (by any library); renamed onto `target` on success, removed on error."""
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    if not (target.parent / STAGING_MARKER).exists():
+    staged = _in_staged_folder(target.parent)  # then made durable once, at the folder's commit
+    if not staged:
         remove_stale_temporaries(target)
     tmp = _create_temporary(target)
     try:
         yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        if not staged:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, target)
-        fsync_dir(target.parent)
+        if not staged:
+            fsync_dir(target.parent)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
@@ -112,7 +119,6 @@ def atomic_write(target: str | Path, mode: str = "w", **open_kwargs: Any) -> Ite
     with atomic_path(target) as tmp, open(tmp, mode, **open_kwargs) as f:
         yield f
         f.flush()
-        os.fsync(f.fileno())
 
 
 def write_text_atomic(target: str | Path, text: str) -> Path:

@@ -265,6 +265,25 @@ def _exchange_function() -> Callable[[Path, Path], bool] | None:
 
 
 _exchange = _exchange_function()
+try:
+    _syncfs: Callable[[int], int] | None = ctypes.CDLL(ctypes.util.find_library("c") or None).syncfs
+except (OSError, AttributeError):
+    _syncfs = None
+
+
+def _make_durable(folder: Path) -> None:
+    """One `syncfs` for the whole folder (Linux), else an fsync per file and folder."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        if _syncfs is not None and _syncfs(fd) == 0:
+            return
+    finally:
+        os.close(fd)
+    for root, _, files in os.walk(folder):
+        for name in files:
+            with open(os.path.join(root, name), "rb") as f:
+                os.fsync(f.fileno())
+        fsync_dir(Path(root))
 
 
 def _new_sibling(final: Path, what: str) -> Path:
@@ -337,8 +356,8 @@ class StagedFolder:
             "files": {f: (self.path / f).stat().st_size for f in files},
         }
         write_json(self.path / MANIFEST_NAMES[self.kind], manifest)
+        _make_durable(self.path)  # every file's data on disk before the folder takes the name
         (self.path / STAGING_MARKER).unlink()
-        fsync_dir(self.path)
         if not self.final.exists():
             os.rename(self.path, self.final)  # onto nothing (or an empty folder made meanwhile)
             fsync_dir(self.final.parent)
