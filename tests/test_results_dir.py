@@ -438,3 +438,31 @@ def run_candidates_frame():
     from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS
 
     return pd.DataFrame({c: [] for c in CANDIDATE_COLUMNS})
+
+
+def test_graphs_and_evaluate_commands_refuse_with_one_line(
+    log_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from sgpr_logs.cli import main
+
+    def exit_code(args: list[str]) -> tuple[int, list[str]]:
+        with pytest.raises(SystemExit) as done:
+            main(args)
+        return done.value.code, capsys.readouterr().err.strip().splitlines()
+
+    code, err = exit_code(["graphs", str(log_path), "-o", "", "-q"])
+    assert code == 2 and err == ["error: the output folder is an empty path (use -o/--output DIR)"]
+    code, err = exit_code(["graphs", str(log_path), "-o", str(log_path), "-q"])
+    assert code == 2 and len(err) == 1 and "is the input" in err[0]
+    code, err = exit_code(["graphs", str(log_path), "-o", str(tmp_path), "-q"])  # holds the log
+    assert code == 2 and len(err) == 1 and "holds the input" in err[0]
+    out = tmp_path / "o"
+    run_detection(log_path, output_dir=out, stages=fake_stages())
+    (out / "gt.txt").write_text("1 0 0 0 0 0 0 1\n")
+    code, err = exit_code(["evaluate", str(out), "--gt-file", str(out / "gt.txt")])
+    assert code == 2 and len(err) == 1 and "holds the input" in err[0]
+    (out / "gt.txt").unlink()
+    (out / "notes.txt").write_text("mine")
+    code, err = exit_code(["evaluate", str(out)])
+    assert code == 2 and len(err) == 1 and "notes.txt" in err[0] and "RESULTS_DIR" in err[0]
+    assert (out / "notes.txt").read_text() == "mine"

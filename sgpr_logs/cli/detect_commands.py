@@ -315,7 +315,9 @@ def evaluate(
 
     from sgpr_logs.config import load_config
     from sgpr_logs.pipeline import evaluate_results
+    from sgpr_logs.writers.results_dir import check_output
 
+    check_output(results_dir, "detect", [gt_file, weights], "RESULTS_DIR")  # before loading a model
     model = None
     if weights is not None:
         from sgpr_logs.model import SGPRModel
