@@ -104,7 +104,7 @@ def test_empty_output_is_an_error_and_the_working_folder_is_untouched(
     assert (
         sorted(os.listdir(work)) == ["config.yaml"] and (work / "config.yaml").read_text() == "mine: true\n"
     )
-    with pytest.raises(OutputError, match="did not write"):  # `-o .`: a folder not ours
+    with pytest.raises(OutputError, match="not a sgpr-logs results folder"):  # `-o .`: not ours
         run_detection(log_path, output_dir=".", stages=_no_work_stages())
 
 
@@ -115,7 +115,7 @@ def test_folder_not_ours_is_refused_naming_the_file_and_option(log_path: Path, t
     with pytest.raises(OutputError) as err:
         run_detection(log_path, output_dir=out, stages=_no_work_stages())
     text = err.value.one_line()
-    assert "notes.txt" in text and "not a sgpr-logs results folder" in text and "another -o/--output" in text
+    assert "notes.txt, not from a complete sgpr-logs run" in text and "another -o/--output" in text
     assert (out / "notes.txt").read_text() == "keep me"
     # ... also when it sits beside our files in a results folder
     good = tmp_path / "good"
@@ -360,6 +360,11 @@ def test_evaluate_rewrites_the_folder_as_one_unit(log_path: Path, tmp_path: Path
     manifest = read_manifest(out)
     assert sorted(manifest["files"]) == sorted(k for k in after if k != MANIFEST_NAME)
     assert "evaluated" in manifest and _siblings(out) == []
+    _write_graphs(out / "graphs", 2)  # a nested graphs folder is carried, not listed as detect's
+    evaluate_results(out, model=FakeModel())
+    assert not any(f.startswith("graphs/") for f in read_manifest(out)["files"])
+    assert read_manifest(out / "graphs")["kind"] == "graphs"
+    after = _snapshot(out)
     # interrupted while writing: the folder as it was
     import sgpr_logs.evaluation as evaluation
 

@@ -206,8 +206,8 @@ def check_output(
     if foreign:
         more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
         raise OutputError(
-            f"not a sgpr-logs results folder: it holds {foreign[0]}{more}, which sgpr-logs did not "
-            "write; refusing to replace it",
+            f"not a sgpr-logs results folder: it holds {foreign[0]}{more}, not from a complete "
+            "sgpr-logs run; refusing to replace it",
             path=shown,
             option=f"{fix}, or move those files away",
         )
@@ -320,7 +320,12 @@ class StagedFolder:
         """Hard-link (or copy) the files of the current folder that `keep` names into the new one."""
         if not self.final.is_dir():
             return
+        nested = {
+            p.name for p in self.final.iterdir() if p.is_dir() and unit_kind(p) not in (None, self.kind)
+        }
         for f in _files_under(self.final):
+            if f.split("/", 1)[0] in nested:
+                continue  # carried over whole at commit
             if f in _BOOKKEEPING or _ATOMIC_LEFTOVER.fullmatch(f) or not keep(f):
                 continue
             src, dst = self.final / f, self.path / f
