@@ -471,3 +471,24 @@ def test_graphs_and_evaluate_commands_refuse_with_one_line(
     code, err = exit_code(["evaluate", str(out)])
     assert code == 2 and len(err) == 1 and "notes.txt" in err[0] and "RESULTS_DIR" in err[0]
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_a_run_killed_while_writing_is_cleaned_up_by_the_next(log_path: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    run_detection(log_path, output_dir=out, stages=fake_stages())
+    before = _snapshot(out)
+    script = (
+        "import os, signal, sys\n"
+        "from sgpr_logs.writers.atomic_files import atomic_write\n"
+        "from sgpr_logs.writers.results_dir import stage_results\n"
+        "s = stage_results(sys.argv[1], 'detect')\n"
+        "with atomic_write(s.path / 'loop_candidates.csv') as f:\n"
+        "    f.write('half')\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, "-c", script, str(out)], env=env, check=False)
+    assert done.returncode == -9
+    assert _snapshot(out) == before and len(_siblings(out)) == 1  # the killed run's folder
+    run_detection(log_path, output_dir=out, stages=fake_stages())
+    assert _siblings(out) == [] and read_manifest(out) is not None

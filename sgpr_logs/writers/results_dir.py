@@ -65,7 +65,8 @@ _LEGACY_DETECT = re.compile(
     r"|evaluation/(summary\.json|pr_curve\.csv|pr_curve\.png|trajectory_loops\.png))"
 )
 _LEGACY_GRAPHS = re.compile(r"(\d{6}_\d+\.json|index\.csv)")
-_ATOMIC_LEFTOVER = re.compile(r"(.*/)?\.[^/]+\.[A-Za-z0-9_.]+\.tmp")
+# Temporaries of `atomic_files` (`.<name>.<pid>.<8 hex>.tmp`) and of its mkstemp predecessor.
+_ATOMIC_LEFTOVER = re.compile(r"(.*/)?\.[^/]+\.(\d+\.[0-9a-f]{8}|[a-z0-9_]{8})\.tmp")
 
 
 class OutputError(SgprError):
