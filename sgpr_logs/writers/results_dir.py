@@ -185,9 +185,12 @@ def check_output(
             continue
         src = _resolved(p)
         if src == final or final in src.parents:
-            what = "is" if src == final else "holds"
+            if src == final:
+                raise OutputError(f"the output folder is the input {p}", path=shown, option=fix)
             raise OutputError(
-                f"the output folder {what} the input {p}; it would be replaced", path=shown, option=fix
+                f"the output folder holds the input {p}; it would be replaced",
+                path=shown,
+                option=f"{fix}, or move {src.name} out of the folder first",
             )
     if final.exists() and not final.is_dir():
         raise OutputError("exists and is not a folder; results are a folder", path=shown, option=fix)
