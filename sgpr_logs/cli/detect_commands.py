@@ -115,8 +115,13 @@ def _summary_table(summary: dict, evaluation: dict | None):
 def detect(
     log: Annotated[Path, typer.Argument(help="The log: .mcap, ROS 1 .bag, or a ROS 2 bag folder.")],
     output: Annotated[
-        Optional[Path],  # noqa: UP045 (typer reads the annotation at runtime)
-        typer.Option("--output", "-o", help="Results folder (default: <log stem>.sgpr/ beside the log)."),
+        Optional[str],  # noqa: UP045 (typer reads the annotation at runtime; str so "" stays "")
+        typer.Option(
+            "--output",
+            "-o",
+            metavar="DIR",
+            help="Results folder, replaced whole (default: <log stem>.sgpr/ beside the log).",
+        ),
     ] = None,
     config: Annotated[
         Optional[Path],  # noqa: UP045
@@ -361,7 +366,9 @@ def evaluate(
     from sgpr_logs.cli.output import print_json, status_console
     from sgpr_logs.config import load_config
     from sgpr_logs.pipeline import evaluate_results
+    from sgpr_logs.writers.results_dir import check_output
 
+    check_output(results_dir, "detect", [gt_file, weights], "RESULTS_DIR")  # before loading a model
     model = None
     if weights is not None:
         from sgpr_logs.model import SGPRModel
