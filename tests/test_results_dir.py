@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from test_pipeline import FakeModel, fake_posed_scans, fake_stages
 
+from sgpr_logs.config import load_config
 from sgpr_logs.pipeline import Stages, evaluate_results, run_detection
 from sgpr_logs.writers.atomic_files import STAGING_MARKER, atomic_write
 from sgpr_logs.writers.results_dir import MANIFEST_NAME, OutputError, read_manifest
@@ -73,7 +74,7 @@ def test_output_folder_holding_the_log_is_refused(tmp_path: Path) -> None:
         run_detection(log, output_dir=log, stages=_no_work_stages())
 
 
-@pytest.mark.parametrize("role", ["config", "gt_file", "weights"])
+@pytest.mark.parametrize("role", ["gt_file", "weights"])
 def test_output_folder_holding_another_input_is_refused(log_path: Path, tmp_path: Path, role: str) -> None:
     out = tmp_path / "o"
     run_detection(log_path, output_dir=out, stages=fake_stages())
@@ -83,6 +84,20 @@ def test_output_folder_holding_another_input_is_refused(log_path: Path, tmp_path
     with pytest.raises(OutputError, match="holds the input"):
         run_detection(log_path, output_dir=out, stages=_no_work_stages(), **kwargs)
     assert _snapshot(out) == before
+
+
+def test_a_run_repeated_with_its_own_config_replaces_the_folder(log_path: Path, tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    run_detection(log_path, output_dir=out, stages=fake_stages(), threshold=0.8)
+    run_detection(log_path, output_dir=out, config=out / "config.yaml", stages=fake_stages(), top_k=2)
+    again = load_config(out / "config.yaml")
+    assert (again.threshold, again.top_k) == (0.8, 2) and read_manifest(out)["kind"] == "detect"
+    foreign = tmp_path / "mine" / "config.yaml"  # a config.yaml that is not a run's own stays sacred
+    foreign.parent.mkdir()
+    foreign.write_text("threshold: 0.7\n")
+    with pytest.raises(OutputError, match="holds the input"):
+        run_detection(log_path, output_dir=foreign.parent, config=foreign, stages=_no_work_stages())
+    assert foreign.read_text() == "threshold: 0.7\n"
 
 
 def test_empty_output_is_an_error_and_the_working_folder_is_untouched(

@@ -60,7 +60,7 @@ KINDS = ("detect", "graphs")
 
 # What an sgpr-logs before manifests wrote (recognised so its folders can be replaced).
 _LEGACY_DETECT = re.compile(
-    r"(config\.yaml|loop_candidates\.csv|keyframes\.csv|keyframes\.tum|embeddings\.npy|posegraph\.g2o"
+    r"(config\.yaml|loop_candidates\.csv|keyframes\.csv|keyframes(_gt)?\.tum|embeddings\.npy|posegraph\.g2o"
     r"|loops\.mcap|run\.json|[^/]+\.with_loops\.mcap"
     r"|evaluation/(summary\.json|pr_curve\.csv|pr_curve\.png|trajectory_loops\.png))"
 )
@@ -405,6 +405,13 @@ def stage_results(
     return StagedFolder(final, Path(target), kind, option)
 
 
+def _own_config(p: Path) -> bool:
+    """A results folder's own config.yaml, passed back with --config: read before the run starts,
+    and what it held is in the new folder's config.yaml (the effective configuration), so the
+    rerun that replaces it loses nothing (the README's way of repeating a run)."""
+    return p.name == "config.yaml" and unit_kind(_resolved(p).parent) == "detect"
+
+
 def detect_inputs(log_path: Path, cfg: Any, config: Any = None) -> list[str | Path | None]:
     """Every file a detect run reads: the log, its config file, weights, label map, pose files."""
     files: list[str | Path | None] = [
@@ -413,7 +420,7 @@ def detect_inputs(log_path: Path, cfg: Any, config: Any = None) -> list[str | Pa
         cfg.read.get("gt_file"),
         cfg.read.get("pose_file"),
     ]
-    if isinstance(config, (str, Path)):
+    if isinstance(config, (str, Path)) and not _own_config(Path(config)):
         files.append(config)
     if cfg.label_map and Path(cfg.label_map).is_file():
         files.append(cfg.label_map)
