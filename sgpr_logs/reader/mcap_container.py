@@ -8,13 +8,14 @@ rosbags, the mcap writers); one chunk at a time is held in memory.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from sgpr_logs.errors import LogReadError, MessageDecodeError
-from sgpr_logs.reader.containers import RawMessage, TopicInfo, normalize_msgtype
+from sgpr_logs.reader.containers import RawMessage, TopicInfo, normalize_msgtype, require_regular_file
 from sgpr_logs.reader.foxglove_pointcloud import FOXGLOVE_POINTCLOUD
 
 log = logging.getLogger(__name__)
@@ -65,6 +66,7 @@ class McapContainer:
     def _check_header(f: Path) -> None:
         from sgpr_logs.reader.mcap_records import MAGIC, OP_HEADER
 
+        require_regular_file(f)
         try:
             with f.open("rb") as fh:
                 head = fh.read(len(MAGIC) + 1)
@@ -75,38 +77,70 @@ class McapContainer:
 
     # -- index -----------------------------------------------------------------------------
 
-    def _summary_topics(self, f: Path) -> tuple[dict[str, TopicInfo], int, int] | None:
-        """Topics and counts from the summary section, when the file has a complete one."""
-        from mcap.reader import SeekingReader
+    def _summary_topics(self, f: Path) -> tuple[dict[str, TopicInfo], int | None, int | None] | None:
+        """Topics and counts from the summary section, when the file has statistics; channels and
+        schemas the summary does not repeat are looked up in the data section. None: count instead."""
+        from sgpr_logs.reader.mcap_summary import read_summary
 
         try:
             with f.open("rb") as fh:
-                summary = SeekingReader(fh).get_summary()
-        except Exception:  # damaged tail: the counting pass below reads what is there
+                summary = read_summary(fh, self.verify_crc)
+        except OSError:
             return None
         if summary is None or summary.statistics is None:
             return None
         stats = summary.statistics
+        if sum(stats.channel_message_counts.values()) != stats.message_count:
+            return None  # no per-channel counts (or inconsistent ones): count the messages
+        if any(summary.missing_definitions()) and not self._definitions_from_data(f, summary):
+            return None
         # Per-channel span at chunk granularity (the chunks that index the channel).
         spans: dict[int, list[int]] = {}
         for ci in summary.chunk_indexes:
-            for cid in ci.message_index_offsets:
-                span = spans.setdefault(cid, [ci.message_start_time, ci.message_end_time])
-                span[0] = min(span[0], ci.message_start_time)
-                span[1] = max(span[1], ci.message_end_time)
+            for cid in ci.channel_ids:
+                span = spans.setdefault(cid, [ci.start_ns, ci.end_ns])
+                span[0] = min(span[0], ci.start_ns)
+                span[1] = max(span[1], ci.end_ns)
         out: dict[str, TopicInfo] = {}
         for cid, channel in summary.channels.items():
             schema = summary.schemas.get(channel.schema_id)
             msgtype = normalize_msgtype(schema.name) if schema else ""
             count = stats.channel_message_counts.get(cid, 0)
             prev = out.get(channel.topic)
-            span = spans.get(cid, [stats.message_start_time, stats.message_end_time])
+            span = spans.get(cid, [stats.start_ns, stats.end_ns])
             first = span[0] if count else None
             last = span[1] if count else None
             if prev is not None:
                 count += prev.count
-            out[channel.topic] = TopicInfo(channel.topic, msgtype, count, first, last)
-        return out, stats.message_start_time, stats.message_end_time
+                first = min((x for x in (first, prev.first_ns) if x is not None), default=None)
+                last = max((x for x in (last, prev.last_ns) if x is not None), default=None)
+            out[channel.topic] = TopicInfo(
+                channel.topic, msgtype or (prev.msgtype if prev else ""), count, first, last
+            )
+        if not stats.message_count:  # no messages: the statistics' times are zeros, not a span
+            return out, None, None
+        return out, stats.start_ns, stats.end_ns
+
+    def _definitions_from_data(self, f: Path, summary) -> bool:
+        """Fill in the channels and schemas a summary does not repeat from the data section, read
+        from the start only until every one is found (writers define them before their first
+        message, so usually in the first chunk). False: some are not in the file (or it is damaged
+        before them): the caller counts messages instead."""
+        from sgpr_logs.reader.mcap_records import ChannelRecord, McapDamageError, SchemaRecord
+
+        try:
+            with contextlib.closing(self._batches(f)) as batches:
+                for batch in batches:
+                    for rec in batch:
+                        if isinstance(rec, SchemaRecord):
+                            summary.schemas.setdefault(rec.id, rec)
+                        elif isinstance(rec, ChannelRecord):
+                            summary.channels.setdefault(rec.id, rec)
+                    if not any(summary.missing_definitions()):
+                        return True
+        except McapDamageError:
+            return False
+        return False
 
     def _counting_pass(self, f: Path) -> tuple[dict[str, TopicInfo], int | None, int | None]:
         counts: dict[str, list] = {}

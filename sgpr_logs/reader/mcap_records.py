@@ -76,6 +76,8 @@ class MessageRecord:
     channel_id: int
     log_time: int
     data: memoryview
+    sequence: int = 0
+    publish_time: int = 0
 
 
 @dataclass(frozen=True)
@@ -83,18 +85,26 @@ class DataEndRecord:
     pass
 
 
-def _string(buf, pos: int) -> tuple[str, int]:
+def _prefixed(buf, pos: int) -> tuple[memoryview | bytes, int]:
+    """A u32-length-prefixed byte string at `pos`, bounded by its record."""
     (n,) = _U32.unpack_from(buf, pos)
     pos += 4
-    return bytes(buf[pos : pos + n]).decode("utf-8", errors="replace"), pos + n
+    if pos + n > len(buf):
+        raise ValueError(f"a field of {n} bytes runs past the end of its {len(buf)}-byte record")
+    return buf[pos : pos + n], pos + n
+
+
+def _string(buf, pos: int) -> tuple[str, int]:
+    raw, pos = _prefixed(buf, pos)
+    return bytes(raw).decode("utf-8", errors="replace"), pos
 
 
 def _schema(body) -> SchemaRecord:
     (sid,) = _U16.unpack_from(body, 0)
     name, pos = _string(body, 2)
     encoding, pos = _string(body, pos)
-    (n,) = _U32.unpack_from(body, pos)
-    return SchemaRecord(sid, name, encoding, bytes(body[pos + 4 : pos + 4 + n]))
+    data, _ = _prefixed(body, pos)
+    return SchemaRecord(sid, name, encoding, bytes(data))
 
 
 def _channel(body) -> ChannelRecord:
@@ -105,8 +115,8 @@ def _channel(body) -> ChannelRecord:
 
 
 def _message(body: memoryview) -> MessageRecord:
-    cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
-    return MessageRecord(cid, log_time, body[_MSG.size :])
+    cid, seq, log_time, pub = _MSG.unpack_from(body, 0)
+    return MessageRecord(cid, log_time, body[_MSG.size :], seq, pub)
 
 
 _local = threading.local()
@@ -124,13 +134,25 @@ def _zstd():
 
 
 def _decompress(compression: str, data: memoryview, size: int) -> memoryview:
+    """A chunk's records. The header's uncompressed size is checked against the frame's own before
+    any buffer of that size is allocated: a damaged size field must not ask for terabytes."""
     if compression == "":
         return data
     if compression == "zstd":
+        import zstandard
+
+        declared = zstandard.frame_content_size(data)
+        if declared >= 0 and declared != size:
+            raise ValueError(f"chunk's zstd frame holds {declared} bytes, its header says {size}")
+        if declared < 0:  # no size in the frame: let the output grow with what is really there
+            return memoryview(_zstd().decompressobj().decompress(data))
         return memoryview(_zstd().decompress(data, max_output_size=size))
     if compression == "lz4":
         import lz4.frame
 
+        declared = lz4.frame.get_frame_info(data)["content_size"]
+        if declared and declared != size:
+            raise ValueError(f"chunk's lz4 frame holds {declared} bytes, its header says {size}")
         return memoryview(lz4.frame.decompress(bytes(data)))
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
@@ -147,6 +169,8 @@ def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
     pos += 8
     if pos + n > len(body):
         raise ValueError("chunk records run past the chunk")
+    if compression == "" and n != size:
+        raise ValueError(f"uncompressed chunk holds {n} bytes, its header says {size}")
     data = _decompress(compression, body[pos : pos + n], size)
     if len(data) != size:
         raise ValueError(f"chunk holds {len(data)} bytes, its header says {size}")
@@ -207,6 +231,10 @@ def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
             start = good + _OP_LEN.size
             if start + length > size:  # a file still being written may have grown since
                 size = os.fstat(fh.fileno()).st_size
+            if start + length > size:  # a damaged length: never allocate more than the file holds
+                raise McapDamageError(
+                    good, f"a record of {length} bytes runs past the end of the file ({size} bytes)"
+                )
             view = _mapped(fh, start, length) if length >= MAP_MIN and start + length <= size else None
             if view is None:
                 body = fh.read(length)
@@ -232,7 +260,11 @@ def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
             return
         else:
             if good + _OP_LEN.size + length > size:
-                raise McapDamageError(good, f"the file ends inside a record of {length} bytes")
+                size = os.fstat(fh.fileno()).st_size
+            if good + _OP_LEN.size + length > size:
+                raise McapDamageError(
+                    good, f"a record of {length} bytes runs past the end of the file ({size} bytes)"
+                )
             fh.seek(length, 1)
             good += _OP_LEN.size + length
             if op == OP_DATA_END:
