@@ -5,6 +5,16 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def printable(text: str | Path) -> str:
+    """`text` safe to print or encode as UTF-8 anywhere: a file name that is not UTF-8 reaches
+    Python with its bytes as lone surrogates (b'drive\\xff.mcap' is 'drive\\udcff.mcap'), which a
+    strict UTF-8 stream refuses; here those bytes read as escapes, 'drive\\xff.mcap'."""
+    try:
+        return str(text).encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:  # a lone surrogate that is no escaped byte
+        return str(text).encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 class SgprError(Exception):
     """Base of every error that is the user's input, not a bug: the CLI prints it on one line."""
 
@@ -25,14 +35,14 @@ class SgprError(Exception):
     def one_line(self) -> str:
         parts = []
         if self.path:
-            parts.append(self.path)
+            parts.append(printable(self.path))
         if self.topic:
             parts.append(f"topic {self.topic}")
         where = ": ".join(parts)
         text = f"{where}: {self.message}" if where else self.message
         if self.option:
             text += f" (use {self.option})"
-        return " ".join(text.split())
+        return printable(" ".join(text.split()))
 
 
 class LogReadError(SgprError):

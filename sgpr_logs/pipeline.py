@@ -41,7 +41,7 @@ from sgpr_logs.detector import (
     travelled_distance,
     verified_confidence,
 )
-from sgpr_logs.errors import ConfigError, LabelError, PoseError, SgprError
+from sgpr_logs.errors import ConfigError, LabelError, PoseError, SgprError, printable
 from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, KEYFRAME_COLUMNS
 
 log = logging.getLogger(__name__)
@@ -834,7 +834,7 @@ def run_detection(
                 files += report.write(out_dir / "evaluation", cfg.threshold)
 
     summary = {
-        "log": str(path),
+        "log": printable(path),
         "output_dir": str(out_dir) if write else None,
         "keyframes": n,
         "candidates": len(candidates),
@@ -901,7 +901,7 @@ def _write_outputs(
         metadata = {
             "config": config_text,
             "versions": json.dumps(versions(), sort_keys=True),
-            "input": str(path),
+            "input": printable(path),
             "model": str(getattr(model, "source", "") or cfg.weights or "default"),
             "frame_id": fixed_frame,
         }

@@ -18,10 +18,19 @@ EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
+def _print_any_file_name() -> None:
+    """A file name that is not UTF-8 reaches Python as lone surrogates, which a strict stream
+    refuses to print (a traceback after the whole run): print them as the name's own bytes."""
+    for stream in (sys.stdout, sys.stderr):
+        if getattr(stream, "errors", None) == "strict" and hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="surrogateescape")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
     from sgpr_logs.errors import SgprError
 
+    _print_any_file_name()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         app(args=argv, prog_name="sgpr-logs")

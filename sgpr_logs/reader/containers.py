@@ -7,6 +7,8 @@ message objects, so the rest of the reader sees one message model whatever the f
 from __future__ import annotations
 
 import logging
+import os
+import stat
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,7 +74,32 @@ def normalize_msgtype(name: str) -> str:
     return name.strip()
 
 
+_NOT_REGULAR = (
+    (stat.S_ISFIFO, "a named pipe (FIFO)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISDIR, "a directory"),
+)
+
+
+def require_regular_file(path: Path) -> None:
+    """Refuse what is not a regular file before opening it: opening a FIFO blocks until someone
+    writes to it, and a device or directory is no log. Symbolic links to files are followed."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise LogReadError(f"cannot read the file ({exc.strerror or exc})", path=path) from None
+    if stat.S_ISREG(mode):
+        return
+    what = next((name for test, name in _NOT_REGULAR if test(mode)), "not a regular file")
+    raise LogReadError(
+        f"is {what}, not a log file: pass a .mcap or .bag file, or a ROS 2 bag folder", path=path
+    )
+
+
 def _sniff(path: Path) -> bytes:
+    require_regular_file(path)
     try:
         with path.open("rb") as f:
             return f.read(16)
@@ -84,6 +111,7 @@ def _ros2_folder(path: Path, verify_crc: bool) -> Container:
     import yaml
 
     meta_path = path / "metadata.yaml"
+    require_regular_file(meta_path)
     try:
         meta = yaml.safe_load(meta_path.read_text())
         info = meta["rosbag2_bagfile_information"]
@@ -97,9 +125,14 @@ def _ros2_folder(path: Path, verify_crc: bool) -> Container:
         present = [f for f in files if f.exists()]
         if not present:
             raise LogReadError("ROS 2 bag folder lists no .mcap file that exists", path=path)
+        for f in present:
+            require_regular_file(f)
         return McapContainer(present, kind="ros2 bag (mcap)", path=path, verify_crc=verify_crc)
     from sgpr_logs.reader.rosbags_container import RosbagsContainer
 
+    for f in files:
+        if f.exists():
+            require_regular_file(f)
     return RosbagsContainer(path, kind=f"ros2 bag ({storage or 'sqlite3'})")
 
 
@@ -108,7 +141,7 @@ def open_container(path: str | Path, verify_crc: bool = False) -> Container:
     p = Path(path).expanduser()
     if not p.exists():
         raise LogReadError("no such file or directory", path=p)
-    if p.is_dir():
+    if p.is_dir():  # a ROS 2 bag folder; every other path must be a regular file (checked on opening)
         if (p / "metadata.yaml").is_file():
             return _ros2_folder(p, verify_crc)
         inside = sorted(x.name for x in p.iterdir() if x.suffix in {".mcap", ".bag", ".db3"})

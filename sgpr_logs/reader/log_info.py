@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from sgpr_logs.errors import printable
 from sgpr_logs.reader.containers import TopicInfo
 from sgpr_logs.reader.pointcloud2 import CloudField, cloud_fields
 from sgpr_logs.reader.topic_roles import TopicRoles
@@ -99,7 +100,7 @@ def build_info(log) -> LogInfo:
                 "is_bigendian": bool(msg.is_bigendian),
             }
     return LogInfo(
-        path=str(log.path),
+        path=printable(log.path),
         container=log.kind,
         start_ns=start,
         end_ns=end,
