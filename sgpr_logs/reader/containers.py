@@ -142,7 +142,7 @@ def open_container(path: str | Path, verify_crc: bool = False) -> Container:
     if not p.exists():
         raise LogReadError("no such file or directory", path=p)
     if p.is_dir():  # a ROS 2 bag folder; every other path must be a regular file (checked on opening)
-        if (p / "metadata.yaml").is_file():
+        if (p / "metadata.yaml").exists():  # not a regular file: refused there, not taken for no bag
             return _ros2_folder(p, verify_crc)
         inside = sorted(x.name for x in p.iterdir() if x.suffix in {".mcap", ".bag", ".db3"})
         hint = f"; it holds {', '.join(inside[:5])}: pass one of those files" if inside else ""

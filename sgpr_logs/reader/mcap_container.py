@@ -56,7 +56,7 @@ class McapContainer:
         self.path = path
         self._stores: dict[tuple[str, str], object] = {}  # (encoding, msgtype) -> type store
         self._known: dict[str, set[str]] = {"cdr": set(), "ros1": set()}
-        self._warned: set[Path] = set()
+        self._warned: set[Path | tuple[Path, str]] = set()
         self._topics: dict[str, TopicInfo] | None = None
         self._range: tuple[int | None, int | None] = (None, None)
         for f in self.files:
@@ -218,12 +218,14 @@ class McapContainer:
         schemas: dict[int, SchemaRecord] = {}
         channels: dict[int, tuple[ChannelRecord, str, str]] = {}
         seen_data_end = False
+        orphans: dict[int, int] = {}  # channel id -> messages with no channel record before them
         try:
             for batch in read_ahead(lambda: self._batches(f)):
                 for rec in batch:
                     if isinstance(rec, MessageRecord):
                         entry = channels.get(rec.channel_id)
                         if entry is None:
+                            orphans[rec.channel_id] = orphans.get(rec.channel_id, 0) + 1
                             continue
                         channel, msgtype, encoding = entry
                         if wanted is not None and channel.topic not in wanted:
@@ -242,6 +244,15 @@ class McapContainer:
                         seen_data_end = True
         except McapDamageError as exc:
             self._warn_damage(f, exc.offset, f.stat().st_size, exc.why, seen_data_end)
+        if orphans and (f, "orphans") not in self._warned:
+            self._warned.add((f, "orphans"))
+            log.warning(
+                "%s: %d messages skipped: no channel record before them (channel ids %s); "
+                "the file breaks the MCAP rule that a channel is defined before its messages",
+                f,
+                sum(orphans.values()),
+                ", ".join(map(str, sorted(orphans))),
+            )
 
     def _batches(self, f: Path) -> Iterator[list]:
         from sgpr_logs.reader.mcap_records import scan_batches
