@@ -112,17 +112,19 @@ def _damage_record_in_chunk(data: bytearray) -> None:
     _put(data, pos + 4 + n + 8 + 1, "<Q", 1 << 61)  # the first record inside the chunk
 
 
+# case: (format, damage, why, whether reading goes on after the chunk). A chunk whose own length is
+# sound (the summary's chunk index confirms it) is skipped; a damaged chunk length ends the reading.
 DAMAGE = {
-    "chunk length": ("mcap-zstd", _damage_chunk_length, "runs past the end of the file"),
-    "chunk uncompressed size": ("mcap-zstd", _damage_uncompressed_size, "its header says"),
-    "chunk records length": ("mcap", _damage_records_length, "run past the chunk"),
-    "record length in a chunk": ("mcap", _damage_record_in_chunk, "runs past the end of its chunk"),
+    "chunk length": ("mcap-zstd", _damage_chunk_length, "runs past the end of the file", False),
+    "chunk uncompressed size": ("mcap-zstd", _damage_uncompressed_size, "its header says", True),
+    "chunk records length": ("mcap", _damage_records_length, "run past the chunk", True),
+    "record length in a chunk": ("mcap", _damage_record_in_chunk, "runs past the end of its chunk", True),
 }
 
 
 @pytest.mark.parametrize("case", sorted(DAMAGE))
-def test_damaged_length_fields_read_up_to_the_damage_with_a_warning(tmp_path, caplog, case) -> None:
-    fmt, damage, why = DAMAGE[case]
+def test_damaged_length_fields_read_all_that_is_readable_with_a_warning(tmp_path, caplog, case) -> None:
+    fmt, damage, why, goes_on = DAMAGE[case]
     path = _log(tmp_path, fmt)
     data = bytearray(path.read_bytes())
     damage(data)
@@ -131,9 +133,14 @@ def test_damaged_length_fields_read_up_to_the_damage_with_a_warning(tmp_path, ca
         topics = log.topics()
         scans = list(log.scans())
     assert topics["/lidar/points"].count == 20  # from the summary, which is intact
-    assert 0 < len(scans) < 20
     assert [s.index for s in scans] == list(range(len(scans)))
-    assert "damaged or truncated after byte" in caplog.text and why in caplog.text
+    assert why in caplog.text
+    if goes_on:
+        assert 15 <= len(scans) < 20
+        assert "skipped its messages and read on" in caplog.text
+    else:
+        assert 0 < len(scans) < 15
+        assert "damaged or truncated after byte" in caplog.text
 
 
 def test_damaged_summary_lengths_fall_back_to_counting(tmp_path, caplog) -> None:
@@ -287,3 +294,21 @@ def test_chunks_compressed_by_other_writers_and_their_damaged_sizes(tmp_path, ca
         assert container.topics() == {}
     assert "damaged or truncated after byte" in caplog.text
     assert ("its header says 1152921504606846976" if compression == "lz4" else "holds") in caplog.text
+
+
+def test_a_damaged_chunk_the_summary_indexes_is_skipped_and_reading_goes_on(tmp_path, caplog) -> None:
+    path = _log(tmp_path, "mcap-zstd")
+    full = _scans(path)
+    data = bytearray(path.read_bytes())
+    at = _middle_chunk(bytes(data))
+    length = _OP_LEN.unpack_from(data, at)[1]
+    data[at + length - 40 : at + length - 8] = b"\x5a" * 32  # inside its zstd frame
+    path.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING):
+        got = _scans(path)
+    assert 15 <= len(got) < len(full) == 20
+    stamps = [s for s, _, _ in full]
+    assert [s for s, _, _ in got][-1] == stamps[-1]  # read on to the end
+    assert {s for s, _, _ in got} < set(stamps)
+    assert f"damaged chunk at byte {at}" in caplog.text and "read on" in caplog.text
+    assert caplog.text.count("damaged chunk") == 1

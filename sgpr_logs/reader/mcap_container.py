@@ -56,7 +56,8 @@ class McapContainer:
         self.path = path
         self._stores: dict[tuple[str, str], object] = {}  # (encoding, msgtype) -> type store
         self._known: dict[str, set[str]] = {"cdr": set(), "ros1": set()}
-        self._warned: set[Path | tuple[Path, str]] = set()
+        self._warned: set[Path | tuple[Path, str | int]] = set()
+        self._chunk_lengths: dict[Path, dict[int, int]] = {}  # file -> chunk offset -> length
         self._topics: dict[str, TopicInfo] | None = None
         self._range: tuple[int | None, int | None] = (None, None)
         for f in self.files:
@@ -87,7 +88,10 @@ class McapContainer:
                 summary = read_summary(fh, self.verify_crc)
         except OSError:
             return None
-        if summary is None or summary.statistics is None:
+        if summary is None:
+            return None
+        self._chunk_lengths[f] = {c.offset: c.length for c in summary.chunk_indexes}
+        if summary.statistics is None:
             return None
         stats = summary.statistics
         if sum(stats.channel_message_counts.values()) != stats.message_count:
@@ -212,6 +216,7 @@ class McapContainer:
             McapDamageError,
             MessageRecord,
             SchemaRecord,
+            SkippedChunk,
         )
         from sgpr_logs.reader.read_ahead import read_ahead
 
@@ -242,6 +247,15 @@ class McapContainer:
                             self._register(schema, msgtype, encoding)
                     elif isinstance(rec, DataEndRecord):
                         seen_data_end = True
+                    elif isinstance(rec, SkippedChunk) and (f, rec.offset) not in self._warned:
+                        self._warned.add((f, rec.offset))
+                        log.warning(
+                            "%s: damaged chunk at byte %d (%s); skipped its messages and read on "
+                            "after it (the summary's chunk index gives its length)",
+                            f,
+                            rec.offset,
+                            rec.why,
+                        )
         except McapDamageError as exc:
             self._warn_damage(f, exc.offset, f.stat().st_size, exc.why, seen_data_end)
         if orphans and (f, "orphans") not in self._warned:
@@ -258,7 +272,15 @@ class McapContainer:
         from sgpr_logs.reader.mcap_records import scan_batches
 
         with f.open("rb") as fh:
-            yield from scan_batches(fh, verify_crc=self.verify_crc)
+            if f not in self._chunk_lengths:  # where the chunks are, to read on past a damaged one
+                from sgpr_logs.reader.mcap_summary import read_summary
+
+                summary = read_summary(fh, self.verify_crc)
+                self._chunk_lengths[f] = (
+                    {c.offset: c.length for c in summary.chunk_indexes} if summary else {}
+                )
+                fh.seek(0)
+            yield from scan_batches(fh, self.verify_crc, self._chunk_lengths[f])
 
     def _warn_damage(self, f: Path, pos: int, size: int, what: str, complete: bool) -> None:
         if f in self._warned:

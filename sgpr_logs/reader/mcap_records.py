@@ -5,8 +5,11 @@ for 4 MB LiDAR clouds that costs as much as reading the file. Here a large recor
 memory-mapped, not read: an uncompressed chunk's messages are memoryview slices of the page
 cache itself (no copy at all), a compressed one is decompressed straight from the map. Each map
 covers one record and goes when the last message view of it goes, so memory stays bounded.
-Anything that does not parse (a short read, a length past the end, a bad zstd frame, a CRC
-mismatch when asked) raises McapDamageError with the offset of the last whole record. (A file
+Every length field is bounded by the file and by its record or chunk before anything is read
+or allocated. Anything that does not parse (a short read, a length past the end, a bad zstd frame,
+a CRC mismatch when asked) raises McapDamageError with the offset of the last whole record, except
+a chunk whose length the summary's chunk index confirms: that one is a SkippedChunk and the scan
+goes on after it. (A file
 that another process truncates *while* it is being read would fault, SIGBUS, on mapped pages past
 its new end; recorders append to their files, they do not truncate them.)
 """
@@ -19,7 +22,7 @@ import os
 import struct
 import threading
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import BinaryIO
 
@@ -83,6 +86,14 @@ class MessageRecord:
 @dataclass(frozen=True)
 class DataEndRecord:
     pass
+
+
+@dataclass(frozen=True)
+class SkippedChunk:
+    """A chunk whose contents do not parse but whose length the summary confirms: read on after it."""
+
+    offset: int
+    why: str
 
 
 def _prefixed(buf, pos: int) -> tuple[memoryview | bytes, int]:
@@ -208,14 +219,26 @@ def _mapped(fh: BinaryIO, start: int, length: int) -> memoryview | None:
     return memoryview(m)[start - base :]
 
 
+def _damaged(offset: int, op: int, length: int, why: str, chunk_lengths: Mapping[int, int] | None) -> list:
+    """A record that does not parse: skipped where the chunk index vouches for its length (the next
+    record starts where the index says), else the end of what can be read."""
+    if op == OP_CHUNK and chunk_lengths is not None and chunk_lengths.get(offset) == _OP_LEN.size + length:
+        return [SkippedChunk(offset, why)]
+    raise McapDamageError(offset, why)
+
+
 def scan_records(fh: BinaryIO, verify_crc: bool = False) -> Iterator:
     """Schema, Channel, Message and DataEnd records in file order; McapDamageError where parsing stops."""
     for batch in scan_batches(fh, verify_crc):
         yield from batch
 
 
-def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
-    """The records of one top-level record (a chunk's, or a single one) per item, file order."""
+def scan_batches(
+    fh: BinaryIO, verify_crc: bool = False, chunk_lengths: Mapping[int, int] | None = None
+) -> Iterator[list]:
+    """The records of one top-level record (a chunk's, or a single one) per item, file order.
+    `chunk_lengths` (offset -> record length, from the summary's chunk indexes): a chunk found
+    there with that length whose contents are damaged is a SkippedChunk, not the end."""
     size = os.fstat(fh.fileno()).st_size
     if fh.read(len(MAGIC)) != MAGIC:
         raise McapDamageError(0, "no MCAP magic at the start")
@@ -251,9 +274,9 @@ def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
                 else:
                     batch = [_schema(view)]
             except (struct.error, ValueError, MemoryError) as exc:
-                raise McapDamageError(good, str(exc) or type(exc).__name__) from None
+                batch = _damaged(good, op, length, str(exc) or type(exc).__name__, chunk_lengths)
             except Exception as exc:  # zstd / lz4 errors have their own classes
-                raise McapDamageError(good, f"{type(exc).__name__}: {exc}") from None
+                batch = _damaged(good, op, length, f"{type(exc).__name__}: {exc}", chunk_lengths)
             good += _OP_LEN.size + length
             yield batch
         elif op == OP_FOOTER:

@@ -49,6 +49,8 @@ class ChunkIndex:
     start_ns: int
     end_ns: int
     channel_ids: tuple[int, ...]  # the channels the chunk's message indexes name
+    offset: int = 0  # where the chunk record starts in the file
+    length: int = 0  # the chunk record's length, opcode and length field included
 
 
 @dataclass
@@ -83,10 +85,10 @@ def _statistics(body: memoryview) -> Statistics:
 
 
 def _chunk_index(body: memoryview) -> ChunkIndex:
-    start, end, _offset, _length, _ = _CHUNK_INDEX.unpack_from(body, 0)
+    start, end, offset, length, _ = _CHUNK_INDEX.unpack_from(body, 0)
     offsets, pos = _id_map(body, _CHUNK_INDEX.size - 4)
     _string(body, pos + 8)  # compression: checks the record is whole
-    return ChunkIndex(start, end, tuple(offsets))
+    return ChunkIndex(start, end, tuple(offsets), offset, length)
 
 
 def read_summary(fh: BinaryIO, verify_crc: bool = False) -> Summary | None:
