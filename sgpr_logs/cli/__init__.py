@@ -16,6 +16,14 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT
 EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 
+def _print_any_file_name() -> None:
+    """A file name that is not UTF-8 reaches Python as lone surrogates, which a strict stream
+    refuses to print (a traceback after the whole run): print them as the name's own bytes."""
+    for stream in (sys.stdout, sys.stderr):
+        if getattr(stream, "errors", None) == "strict" and hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="surrogateescape")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback;
     so do Ctrl-C (exit 130) and SIGTERM (exit 143), also while the commands are being imported."""
@@ -41,6 +49,7 @@ def main(argv: list[str] | None = None) -> None:
 def _run(argv: list[str] | None) -> None:
     import logging
 
+    _print_any_file_name()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from sgpr_logs.cli.app import app
     from sgpr_logs.errors import SgprError

@@ -5,8 +5,11 @@ for 4 MB LiDAR clouds that costs as much as reading the file. Here a large recor
 memory-mapped, not read: an uncompressed chunk's messages are memoryview slices of the page
 cache itself (no copy at all), a compressed one is decompressed straight from the map. Each map
 covers one record and goes when the last message view of it goes, so memory stays bounded.
-Anything that does not parse (a short read, a length past the end, a bad zstd frame, a CRC
-mismatch when asked) raises McapDamageError with the offset of the last whole record. (A file
+Every length field is bounded by the file and by its record or chunk before anything is read
+or allocated. Anything that does not parse (a short read, a length past the end, a bad zstd frame,
+a CRC mismatch when asked) raises McapDamageError with the offset of the last whole record, except
+a chunk whose length the summary's chunk index confirms: that one is a SkippedChunk and the scan
+goes on after it. (A file
 that another process truncates *while* it is being read would fault, SIGBUS, on mapped pages past
 its new end; recorders append to their files, they do not truncate them.)
 """
@@ -19,7 +22,7 @@ import os
 import struct
 import threading
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import BinaryIO
 
@@ -76,6 +79,8 @@ class MessageRecord:
     channel_id: int
     log_time: int
     data: memoryview
+    sequence: int = 0
+    publish_time: int = 0
 
 
 @dataclass(frozen=True)
@@ -83,18 +88,34 @@ class DataEndRecord:
     pass
 
 
-def _string(buf, pos: int) -> tuple[str, int]:
+@dataclass(frozen=True)
+class SkippedChunk:
+    """A chunk whose contents do not parse but whose length the summary confirms: read on after it."""
+
+    offset: int
+    why: str
+
+
+def _prefixed(buf, pos: int) -> tuple[memoryview | bytes, int]:
+    """A u32-length-prefixed byte string at `pos`, bounded by its record."""
     (n,) = _U32.unpack_from(buf, pos)
     pos += 4
-    return bytes(buf[pos : pos + n]).decode("utf-8", errors="replace"), pos + n
+    if pos + n > len(buf):
+        raise ValueError(f"a field of {n} bytes runs past the end of its {len(buf)}-byte record")
+    return buf[pos : pos + n], pos + n
+
+
+def _string(buf, pos: int) -> tuple[str, int]:
+    raw, pos = _prefixed(buf, pos)
+    return bytes(raw).decode("utf-8", errors="replace"), pos
 
 
 def _schema(body) -> SchemaRecord:
     (sid,) = _U16.unpack_from(body, 0)
     name, pos = _string(body, 2)
     encoding, pos = _string(body, pos)
-    (n,) = _U32.unpack_from(body, pos)
-    return SchemaRecord(sid, name, encoding, bytes(body[pos + 4 : pos + 4 + n]))
+    data, _ = _prefixed(body, pos)
+    return SchemaRecord(sid, name, encoding, bytes(data))
 
 
 def _channel(body) -> ChannelRecord:
@@ -105,8 +126,8 @@ def _channel(body) -> ChannelRecord:
 
 
 def _message(body: memoryview) -> MessageRecord:
-    cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
-    return MessageRecord(cid, log_time, body[_MSG.size :])
+    cid, seq, log_time, pub = _MSG.unpack_from(body, 0)
+    return MessageRecord(cid, log_time, body[_MSG.size :], seq, pub)
 
 
 _local = threading.local()
@@ -124,13 +145,25 @@ def _zstd():
 
 
 def _decompress(compression: str, data: memoryview, size: int) -> memoryview:
+    """A chunk's records. The header's uncompressed size is checked against the frame's own before
+    any buffer of that size is allocated: a damaged size field must not ask for terabytes."""
     if compression == "":
         return data
     if compression == "zstd":
+        import zstandard
+
+        declared = zstandard.frame_content_size(data)
+        if declared >= 0 and declared != size:
+            raise ValueError(f"chunk's zstd frame holds {declared} bytes, its header says {size}")
+        if declared < 0:  # no size in the frame: let the output grow with what is really there
+            return memoryview(_zstd().decompressobj().decompress(data))
         return memoryview(_zstd().decompress(data, max_output_size=size))
     if compression == "lz4":
         import lz4.frame
 
+        declared = lz4.frame.get_frame_info(data)["content_size"]
+        if declared and declared != size:
+            raise ValueError(f"chunk's lz4 frame holds {declared} bytes, its header says {size}")
         return memoryview(lz4.frame.decompress(bytes(data)))
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
@@ -147,6 +180,8 @@ def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
     pos += 8
     if pos + n > len(body):
         raise ValueError("chunk records run past the chunk")
+    if compression == "" and n != size:
+        raise ValueError(f"uncompressed chunk holds {n} bytes, its header says {size}")
     data = _decompress(compression, body[pos : pos + n], size)
     if len(data) != size:
         raise ValueError(f"chunk holds {len(data)} bytes, its header says {size}")
@@ -184,14 +219,26 @@ def _mapped(fh: BinaryIO, start: int, length: int) -> memoryview | None:
     return memoryview(m)[start - base :]
 
 
+def _damaged(offset: int, op: int, length: int, why: str, chunk_lengths: Mapping[int, int] | None) -> list:
+    """A record that does not parse: skipped where the chunk index vouches for its length (the next
+    record starts where the index says), else the end of what can be read."""
+    if op == OP_CHUNK and chunk_lengths is not None and chunk_lengths.get(offset) == _OP_LEN.size + length:
+        return [SkippedChunk(offset, why)]
+    raise McapDamageError(offset, why)
+
+
 def scan_records(fh: BinaryIO, verify_crc: bool = False) -> Iterator:
     """Schema, Channel, Message and DataEnd records in file order; McapDamageError where parsing stops."""
     for batch in scan_batches(fh, verify_crc):
         yield from batch
 
 
-def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
-    """The records of one top-level record (a chunk's, or a single one) per item, file order."""
+def scan_batches(
+    fh: BinaryIO, verify_crc: bool = False, chunk_lengths: Mapping[int, int] | None = None
+) -> Iterator[list]:
+    """The records of one top-level record (a chunk's, or a single one) per item, file order.
+    `chunk_lengths` (offset -> record length, from the summary's chunk indexes): a chunk found
+    there with that length whose contents are damaged is a SkippedChunk, not the end."""
     size = os.fstat(fh.fileno()).st_size
     if fh.read(len(MAGIC)) != MAGIC:
         raise McapDamageError(0, "no MCAP magic at the start")
@@ -207,6 +254,10 @@ def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
             start = good + _OP_LEN.size
             if start + length > size:  # a file still being written may have grown since
                 size = os.fstat(fh.fileno()).st_size
+            if start + length > size:  # a damaged length: never allocate more than the file holds
+                raise McapDamageError(
+                    good, f"a record of {length} bytes runs past the end of the file ({size} bytes)"
+                )
             view = _mapped(fh, start, length) if length >= MAP_MIN and start + length <= size else None
             if view is None:
                 body = fh.read(length)
@@ -223,16 +274,20 @@ def scan_batches(fh: BinaryIO, verify_crc: bool = False) -> Iterator[list]:
                 else:
                     batch = [_schema(view)]
             except (struct.error, ValueError, MemoryError) as exc:
-                raise McapDamageError(good, str(exc) or type(exc).__name__) from None
+                batch = _damaged(good, op, length, str(exc) or type(exc).__name__, chunk_lengths)
             except Exception as exc:  # zstd / lz4 errors have their own classes
-                raise McapDamageError(good, f"{type(exc).__name__}: {exc}") from None
+                batch = _damaged(good, op, length, f"{type(exc).__name__}: {exc}", chunk_lengths)
             good += _OP_LEN.size + length
             yield batch
         elif op == OP_FOOTER:
             return
         else:
             if good + _OP_LEN.size + length > size:
-                raise McapDamageError(good, f"the file ends inside a record of {length} bytes")
+                size = os.fstat(fh.fileno()).st_size
+            if good + _OP_LEN.size + length > size:
+                raise McapDamageError(
+                    good, f"a record of {length} bytes runs past the end of the file ({size} bytes)"
+                )
             fh.seek(length, 1)
             good += _OP_LEN.size + length
             if op == OP_DATA_END:
