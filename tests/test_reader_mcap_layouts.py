@@ -112,19 +112,19 @@ def _damage_record_in_chunk(data: bytearray) -> None:
     _put(data, pos + 4 + n + 8 + 1, "<Q", 1 << 61)  # the first record inside the chunk
 
 
-# case: (format, damage, why, whether reading goes on after the chunk). A chunk whose own length is
-# sound (the summary's chunk index confirms it) is skipped; a damaged chunk length ends the reading.
+# case: (format, damage, why). A chunk whose own length is sound (the summary's chunk index confirms
+# it) is skipped; after a damaged chunk length, reading goes on at the next chunk the summary indexes.
 DAMAGE = {
-    "chunk length": ("mcap-zstd", _damage_chunk_length, "runs past the end of the file", False),
-    "chunk uncompressed size": ("mcap-zstd", _damage_uncompressed_size, "its header says", True),
-    "chunk records length": ("mcap", _damage_records_length, "run past the chunk", True),
-    "record length in a chunk": ("mcap", _damage_record_in_chunk, "runs past the end of its chunk", True),
+    "chunk length": ("mcap-zstd", _damage_chunk_length, "runs past the end of the file"),
+    "chunk uncompressed size": ("mcap-zstd", _damage_uncompressed_size, "its header says"),
+    "chunk records length": ("mcap", _damage_records_length, "run past the chunk"),
+    "record length in a chunk": ("mcap", _damage_record_in_chunk, "runs past the end of its chunk"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(DAMAGE))
 def test_damaged_length_fields_read_all_that_is_readable_with_a_warning(tmp_path, caplog, case) -> None:
-    fmt, damage, why, goes_on = DAMAGE[case]
+    fmt, damage, why = DAMAGE[case]
     path = _log(tmp_path, fmt)
     data = bytearray(path.read_bytes())
     damage(data)
@@ -135,12 +135,20 @@ def test_damaged_length_fields_read_all_that_is_readable_with_a_warning(tmp_path
     assert topics["/lidar/points"].count == 20  # from the summary, which is intact
     assert [s.index for s in scans] == list(range(len(scans)))
     assert why in caplog.text
-    if goes_on:
-        assert 15 <= len(scans) < 20
-        assert "skipped its messages and read on" in caplog.text
-    else:
-        assert 0 < len(scans) < 15
-        assert "damaged or truncated after byte" in caplog.text
+    assert 15 <= len(scans) < 20
+    assert "and read on" in caplog.text
+
+
+def test_a_damaged_length_before_the_chunks_reads_every_indexed_chunk(tmp_path, caplog) -> None:
+    path = _log(tmp_path, "mcap-zstd")
+    full = _scans(path)
+    data = bytearray(path.read_bytes())
+    _put(data, len(MAGIC) + 1, "<Q", 1 << 62)  # the header record, the first after the magic
+    path.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING):
+        got = _scans(path)
+    assert len(got) == len(full) == 20  # every chunk, found through the summary's chunk index
+    assert f"damaged record at byte {len(MAGIC)}" in caplog.text and "and read on" in caplog.text
 
 
 def test_damaged_summary_lengths_fall_back_to_counting(tmp_path, caplog) -> None:
@@ -233,7 +241,8 @@ def test_a_file_name_that_is_not_utf8_reads_and_prints(tmp_path) -> None:
     graphs = _cli("graphs", os.fsdecode(name), cwd=tmp_path)
     assert graphs.returncode == 0, graphs.stderr.decode(errors="replace")
     assert b"Traceback" not in graphs.stderr
-    assert name[:-5] + b".sgpr/graphs" in graphs.stdout  # the folder named after the log, as its bytes
+    # The status line (stderr) names the folder after the log, its odd byte escaped, never a crash.
+    assert b"drive\\udcff.sgpr/graphs" in graphs.stderr
     missing = _cli("detect", os.fsdecode(b"gone\xfe.mcap"), cwd=tmp_path)
     assert missing.returncode == 2
     (line,) = missing.stderr.strip().splitlines()

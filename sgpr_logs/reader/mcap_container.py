@@ -249,13 +249,23 @@ class McapContainer:
                         seen_data_end = True
                     elif isinstance(rec, SkippedChunk) and (f, rec.offset) not in self._warned:
                         self._warned.add((f, rec.offset))
-                        log.warning(
-                            "%s: damaged chunk at byte %d (%s); skipped its messages and read on "
-                            "after it (the summary's chunk index gives its length)",
-                            f,
-                            rec.offset,
-                            rec.why,
-                        )
+                        if rec.resumed_at is None:
+                            log.warning(
+                                "%s: damaged chunk at byte %d (%s); skipped its messages and read on "
+                                "after it (the summary's chunk index gives its length)",
+                                f,
+                                rec.offset,
+                                rec.why,
+                            )
+                        else:
+                            log.warning(
+                                "%s: damaged record at byte %d (%s); skipped to the next chunk the "
+                                "summary indexes, at byte %d, and read on",
+                                f,
+                                rec.offset,
+                                rec.why,
+                                rec.resumed_at,
+                            )
         except McapDamageError as exc:
             self._warn_damage(f, exc.offset, f.stat().st_size, exc.why, seen_data_end)
         if orphans and (f, "orphans") not in self._warned:

@@ -16,6 +16,7 @@ its new end; recorders append to their files, they do not truncate them.)
 
 from __future__ import annotations
 
+import bisect
 import io
 import mmap
 import os
@@ -90,10 +91,13 @@ class DataEndRecord:
 
 @dataclass(frozen=True)
 class SkippedChunk:
-    """A chunk whose contents do not parse but whose length the summary confirms: read on after it."""
+    """A chunk whose contents do not parse but whose length the summary confirms: read on after it.
+    With `resumed_at`, a damaged record (a bad length, say) whose end is unknown: reading went on
+    at the next chunk the summary indexes, at that byte."""
 
     offset: int
     why: str
+    resumed_at: int | None = None
 
 
 def _prefixed(buf, pos: int) -> tuple[memoryview | bytes, int]:
@@ -243,6 +247,29 @@ def scan_batches(
     if fh.read(len(MAGIC)) != MAGIC:
         raise McapDamageError(0, "no MCAP magic at the start")
     good = len(MAGIC)
+    starts = sorted(chunk_lengths or ())
+    while True:
+        try:
+            batch = _next_batch(fh, good, size, verify_crc, chunk_lengths)
+        except McapDamageError as exc:
+            k = bisect.bisect_right(starts, exc.offset)
+            if k == len(starts):  # no indexed chunk after the damage: the end of what can be read
+                raise
+            fh.seek(starts[k])  # the summary says where the next chunk starts: read on there
+            yield [SkippedChunk(exc.offset, exc.why, resumed_at=starts[k])]
+            good = starts[k]
+            continue
+        if batch is None:
+            return
+        good, records = batch
+        if records:
+            yield records
+
+
+def _next_batch(
+    fh: BinaryIO, good: int, size: int, verify_crc: bool, chunk_lengths: Mapping[int, int] | None
+) -> tuple[int, list] | None:
+    """The top-level record at `good`: (where the next one starts, its records); None at the footer."""
     while True:
         head = fh.read(_OP_LEN.size)
         if not head:
@@ -277,10 +304,9 @@ def scan_batches(
                 batch = _damaged(good, op, length, str(exc) or type(exc).__name__, chunk_lengths)
             except Exception as exc:  # zstd / lz4 errors have their own classes
                 batch = _damaged(good, op, length, f"{type(exc).__name__}: {exc}", chunk_lengths)
-            good += _OP_LEN.size + length
-            yield batch
+            return good + _OP_LEN.size + length, batch
         elif op == OP_FOOTER:
-            return
+            return None
         else:
             if good + _OP_LEN.size + length > size:
                 size = os.fstat(fh.fileno()).st_size
@@ -289,6 +315,6 @@ def scan_batches(
                     good, f"a record of {length} bytes runs past the end of the file ({size} bytes)"
                 )
             fh.seek(length, 1)
-            good += _OP_LEN.size + length
             if op == OP_DATA_END:
-                yield [DataEndRecord()]
+                return good + _OP_LEN.size + length, [DataEndRecord()]
+            good += _OP_LEN.size + length
