@@ -288,5 +288,5 @@ def detect_loops(
         mask = eligible_mask(rows, cols, stamps_ns, travelled_m, time_window_s, distance_window_m)
         parts.append(top_k_block(rows, cols, scores[q0:q1, :q1], mask, top_k))
     matches = Matches.concat(parts)
-    rows = select_candidates(matches, threshold, all_queries)
-    return matches, decide(rows, threshold, travelled_m, nms_radius_m)
+    candidates = select_candidates(matches, threshold, all_queries)
+    return matches, decide(candidates, threshold, travelled_m, nms_radius_m)

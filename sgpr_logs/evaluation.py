@@ -442,7 +442,9 @@ def plot_trajectory(
     for sel, color, name in ((true, "tab:green", "true loop"), (~true, "tab:red", "false loop")):
         q, m = q_all[sel], m_all[sel]
         segs = np.stack([xy[q], xy[m]], axis=1) if len(q) else np.zeros((0, 2, 2))
-        ax.add_collection(LineCollection(segs, colors=color, lw=1.0, label=f"{name} ({len(q)})", zorder=3))
+        ax.add_collection(
+            LineCollection(list(segs), colors=color, lw=1.0, label=f"{name} ({len(q)})", zorder=3)
+        )
         ax.scatter(xy[q, 0], xy[q, 1], s=8, color=color, zorder=4)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")

@@ -162,6 +162,7 @@ def estimate_relative_pose(
         k = int(np.lexsort((np.arange(len(counts)), cost, -counts))[0])
         if counts[k] > best_count or (counts[k] == best_count and cost[k] < best_cost):
             best_count, best_cost, best = int(counts[k]), float(cost[k]), (rot[k], t[k])
+    assert best is not None  # len(iq) > 0: the first hypothesis always beats best_count = -1
     rot, t = best
 
     # Refine on the inliers with least squares, re-associating twice.
@@ -462,16 +463,20 @@ def estimate_relative_poses(
     if len(seeds) != len(match_graphs):
         raise ValueError(f"{len(match_graphs)} match graphs but {len(seeds)} seeds")
     if mode != "2d":
-        opts = dict(
-            mode=mode,
-            inlier_m=inlier_m,
-            iterations=iterations,
-            min_inliers=min_inliers,
-            min_inlier_ratio=min_inlier_ratio,
-            max_offset_m=max_offset_m,
-        )
-        pairs = zip(match_graphs, seeds, strict=True)
-        return [estimate_relative_pose(query_graph, g, seed=s, **opts) for g, s in pairs]
+        return [
+            estimate_relative_pose(
+                query_graph,
+                g,
+                seed=s,
+                mode=mode,
+                inlier_m=inlier_m,
+                iterations=iterations,
+                min_inliers=min_inliers,
+                min_inlier_ratio=min_inlier_ratio,
+                max_offset_m=max_offset_m,
+            )
+            for g, s in zip(match_graphs, seeds, strict=True)
+        ]
     out = [RelativePose.failed()] * len(match_graphs)
     if not match_graphs:
         return out

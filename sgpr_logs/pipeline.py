@@ -307,7 +307,8 @@ def _collect_keyframes(
         the_log = stages.open_log(path, cfg.read)
     total = _scan_count(the_log)
     cloud_topic = _role(the_log, "cloud_topic") or "the cloud topic"
-    motion, label_samples = checks.Motion(), []
+    motion = checks.Motion()
+    label_samples: list[np.ndarray] = []
     fixed_frame = "map"
     is_kf = stages.keyframer(cfg)
     graph_of = stages.build_graph(cfg)

@@ -14,6 +14,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -431,12 +432,24 @@ def _file_source(
 
     table = read_pose_file(path, option=option)
     frame = (frame or "").lstrip("/")
-    where = dict(of_lidar=not frame, file_frame=frame, frame_option=option.replace("-file", "-frame"))
+    frame_option = option.replace("-file", "-frame")
     if table.stamps_ns is None:
         mats = np.stack([_matrix(t, q) for t, q in zip(table.translations, table.quaternions, strict=True)])
-        return _PoseSource(name, "file", None, tf, tol_ns, by_index=mats, **where)
+        return _PoseSource(
+            name,
+            "file",
+            None,
+            tf,
+            tol_ns,
+            by_index=mats,
+            of_lidar=not frame,
+            file_frame=frame,
+            frame_option=frame_option,
+        )
     track = PoseTrack("file", frame, table.stamps_ns, table.translations, table.quaternions, source=str(path))
-    return _PoseSource(name, "file", track, tf, tol_ns, **where)
+    return _PoseSource(
+        name, "file", track, tf, tol_ns, of_lidar=not frame, file_frame=frame, frame_option=frame_option
+    )
 
 
 class _PoseInputs:
@@ -707,7 +720,7 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
                 head = pending[0]
                 if inputs.covers(head.stamp_ns, head.frame_id):
                     pending.popleft()
-                    yield from placer.place(head, lambda head=head: log_.scan_of(head))
+                    yield from placer.place(head, partial(log_.scan_of, head))
                 elif len(pending) > PENDING_CLOUDS or pending[-1].stamp_ns - head.stamp_ns > span_ns:
                     again_from = head.index
                     break
@@ -721,7 +734,7 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
         inputs.finish()
         while pending:  # the end of the log: these have every sample there is
             head = pending.popleft()
-            yield from placer.place(head, lambda head=head: log_.scan_of(head))
+            yield from placer.place(head, partial(log_.scan_of, head))
         placer.finish()
         return
     log.info(
@@ -737,6 +750,11 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
     yield from _two_passes(log_, placer, again_from)
 
 
+def _given(scan: Scan) -> Scan:
+    """`decode` of a scan already decoded."""
+    return scan
+
+
 def _two_passes(log_, placer: _Placer, first_index: int) -> Iterator[PosedScan]:
     """Every pose sample first, then the clouds from `first_index` on (a label topic's pairing
     needs `scans()`; otherwise undecoded clouds, so `keep` still spares decoding)."""
@@ -750,9 +768,9 @@ def _two_passes(log_, placer: _Placer, first_index: int) -> Iterator[PosedScan]:
     if stream is None or getattr(log_.roles, "label_topic", None):
         for scan in log_.scans():
             if scan.index >= first_index:
-                yield from placer.place(scan, lambda scan=scan: scan)
+                yield from placer.place(scan, partial(_given, scan))
     else:
         for cloud in stream([]):
             if cloud.index >= first_index:
-                yield from placer.place(cloud, lambda cloud=cloud: log_.scan_of(cloud))
+                yield from placer.place(cloud, partial(log_.scan_of, cloud))
     placer.finish()

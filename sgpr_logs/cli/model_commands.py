@@ -61,7 +61,7 @@ def train(
 ) -> None:
     """Train an SG-PR model for loop detection on simulated (or any ground-truthed) logs."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
     from sgpr_logs.model.keyframe_sets import load_or_build
     from sgpr_logs.model.training import TrainConfig, Trainer
@@ -90,9 +90,11 @@ def train(
         sets = {}
         for path in [*logs, *val]:
             task = bar.add_task(f"graphs {path.name}", total=None, info="")
-            ks = load_or_build(
-                path, cache_dir, keyframe_distance, on_keyframe=lambda n, t=task: bar.update(t, completed=n)
-            )
+
+            def advance(n: int, t: TaskID = task) -> None:
+                bar.update(t, completed=n)
+
+            ks = load_or_build(path, cache_dir, keyframe_distance, on_keyframe=advance)
             bar.update(task, total=len(ks), completed=len(ks), info=f"{len(ks)} keyframes")
             sets[path] = ks
         trainer = Trainer([sets[p] for p in logs], [sets[p] for p in val], config, output)

@@ -45,7 +45,7 @@ def interrupt_signals() -> Iterator[Caught]:
             caught.signal = signum
         raise KeyboardInterrupt
 
-    previous: dict[int, object] = {}
+    previous: dict[signal.Signals, object] = {}
     try:
         for signum in (signal.SIGINT, signal.SIGTERM):
             previous[signum] = signal.signal(signum, handler)

@@ -80,7 +80,7 @@ def save_keyframe_set(path: str | Path, ks: KeyframeSet) -> None:
         ).reshape(-1, 3, 3),
     }
     tmp = path.with_name(f".{path.name}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
+    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]  # keys are array names, never allow_pickle
     tmp.replace(path)
 
 

@@ -9,6 +9,7 @@ all-pairs scoring never re-runs the graph layers (see `scoring.py`).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import cast
 
 import torch
 from torch import nn
@@ -64,6 +65,11 @@ def gather_neighbours(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return rows[flat].view(batch_size, num_points, k, channels)
 
 
+def _edge_conv_parts(layer: nn.Sequential) -> tuple[nn.Conv2d, nn.BatchNorm2d, nn.Module]:
+    """(conv, bn, act) of a layer built by `_edge_conv`; indexing nn.Sequential is typed as Module only."""
+    return cast(nn.Conv2d, layer[0]), cast(nn.BatchNorm2d, layer[1]), layer[2]
+
+
 def edge_conv_eval(layer: nn.Sequential, x: torch.Tensor, k: int) -> torch.Tensor:
     """An EdgeConv layer in eval mode without materialising the (B, 2C, N, k) edge tensor.
 
@@ -72,16 +78,18 @@ def edge_conv_eval(layer: nn.Sequential, x: torch.Tensor, k: int) -> torch.Tenso
     the max over neighbours commutes with both: take the max of W1 x_j where the BN scale is
     positive and the min where it is negative. Same values as the edge form up to rounding.
     """
-    conv, bn, act = layer[0], layer[1], layer[2]
+    conv, bn, act = _edge_conv_parts(layer)
     c_in = x.shape[1]
     w = conv.weight[:, :, 0, 0]
     w1, w2 = w[:, :c_in], w[:, c_in:]
     neighbour = torch.matmul(w1, x)  # (B, C_out, N)
     centre = torch.matmul(w2 - w1, x)  # (B, C_out, N)
     gathered = gather_neighbours(neighbour, knn(x, k))  # (B, N, k, C_out)
-    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    running_mean, running_var = bn.running_mean, bn.running_var
+    assert running_mean is not None and running_var is not None  # _edge_conv's BatchNorm2d tracks them
+    scale = bn.weight / torch.sqrt(running_var + bn.eps)
     picked = torch.where(scale >= 0, gathered.amax(dim=2), gathered.amin(dim=2))  # (B, N, C_out)
-    y = (picked + centre.transpose(1, 2) - bn.running_mean) * scale + bn.bias
+    y = (picked + centre.transpose(1, 2) - running_mean) * scale + bn.bias
     return act(y).transpose(1, 2)
 
 
@@ -92,7 +100,7 @@ def edge_conv_train(layer: nn.Sequential, x: torch.Tensor, k: int) -> torch.Tens
     normalising, unbiased for the running estimate); only the 1x1 convolution moves from edges to
     nodes and the max over neighbours moves before the (monotone) normalisation.
     """
-    conv, bn, act = layer[0], layer[1], layer[2]
+    conv, bn, act = _edge_conv_parts(layer)
     c_in = x.shape[1]
     w = conv.weight[:, :, 0, 0]
     w1, w2 = w[:, :c_in], w[:, c_in:]

@@ -100,8 +100,8 @@ def score_matrix(
                 q = hq[i : i + block]
                 for j in range(0, hd.shape[0], block):
                     d = hd[j : j + block]
-                    s = _ordered_block(net, q, d, order)
-                    out[i : i + block, j : j + block] = s.numpy()
+                    part = _ordered_block(net, q, d, order)
+                    out[i : i + block, j : j + block] = part.numpy()
     finally:
         net.train(was_training)
     return out

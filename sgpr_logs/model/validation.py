@@ -42,7 +42,7 @@ def per_query_f1_max(
     best = masked.argmax(axis=1)
     rows = np.flatnonzero(has)
     hit = distances[rows, best[rows]] <= positive_m
-    revisit = (ok & (distances <= positive_m)).any(axis=1)
+    revisit = np.asarray((ok & (distances <= positive_m)).any(axis=1))  # any(axis): typed as maybe a scalar
     f1, threshold = _f1_max(masked[rows, best[rows]], hit, int(revisit.sum()))
     return {
         "per_query_f1_max": f1,

@@ -11,16 +11,18 @@ from __future__ import annotations
 import errno
 import mmap
 import sys
-from typing import BinaryIO
+from collections.abc import Callable
+from typing import BinaryIO, Literal
 
 import numpy as np
 
 MAP_FLAGS = getattr(mmap, "MAP_SHARED", 0) | getattr(mmap, "MAP_POPULATE", 0)
 _MADV_POPULATE_READ = 22  # Linux 5.14+
-_madvise = None  # libc's madvise once looked up; False where there is none (or the kernel lacks the advice)
+# libc's madvise once looked up; False where there is none (or the kernel lacks the advice)
+_madvise: Callable[..., int] | Literal[False] | None = None
 
 
-def _libc_madvise():
+def _libc_madvise() -> Callable[..., int] | Literal[False] | None:
     global _madvise
     if _madvise is None:
         _madvise = False

@@ -159,7 +159,7 @@ def _xyz_source(msg, by_name: dict[str, CloudField], buf: np.ndarray, n: int) ->
         and x.offset >= 0
         and x.offset + 3 * size <= step
     )
-    if not packed:
+    if not packed or code is None:  # packed implies a known code
         records = point_records(msg, ["x", "y", "z"])
         xyz = np.empty((records.shape[0], 3), dtype=np.float32)
         for i, c in enumerate("xyz"):
@@ -226,6 +226,7 @@ def _valid_rows(
     square = np.empty((min(n, BLOCK), 3), dtype=np.float32)
     beyond = np.empty(min(n, BLOCK), dtype=bool)
     kept = 0
+    block: np.ndarray | None
     with np.errstate(invalid="ignore", over="ignore"):
         for start in range(0, n, BLOCK):
             stop = min(start + BLOCK, n)
@@ -238,7 +239,7 @@ def _valid_rows(
             np.add(s, sq[:, 2], out=s)
             np.less_equal(s, limit2, out=ok)
             if ok.all():
-                if out_labels is not None:
+                if out_labels is not None and lab_src is not None:  # both or neither
                     out_labels[kept : kept + m] = lab_src[start:stop]
                 kept += m
                 continue
@@ -247,7 +248,7 @@ def _valid_rows(
             if beyond[:m].any():
                 far += int(np.count_nonzero(np.isfinite(block[beyond[:m]]).all(axis=1)))
             flat[kept : kept + good] = flat[kept : kept + m][ok]  # the right side is a copy first
-            if out_labels is not None:
+            if out_labels is not None and lab_src is not None:
                 out_labels[kept : kept + good] = lab_src[start:stop][ok]
             kept += good
     # Shrink in place (a realloc, no copy) so the scan neither copies nor keeps the dropped rows.
@@ -334,9 +335,12 @@ def decode_pointcloud2(
             f"the cloud has no field {label_field!r} (fields: {', '.join(sorted(by_name))})",
             option="--label-field",
         )
-    _check_overlaps(msg, by_name, ["x", "y", "z", *([label_field] if use_label else [])])
+    label_names = [label_field] if use_label and label_field is not None else []
+    _check_overlaps(msg, by_name, ["x", "y", "z", *label_names])
     buf, n, extra = _point_bytes(msg)
-    lab_src = _label_source(msg, by_name, buf, n, label_field) if use_label else labels
+    lab_src = (
+        _label_source(msg, by_name, buf, n, label_field) if use_label and label_field is not None else labels
+    )
     if lab_src is not None and lab_src.shape[0] != n:
         raise LabelError(f"{lab_src.shape[0]} labels for a cloud of {n} points")
     compiled = _compiled_rows(msg, by_name, buf, n, label_field if use_label else None, labels)

@@ -279,7 +279,7 @@ class Ros1LinearContainer:
                     header, data, whole = rec
                     op = header["op"][0]
                     if not whole:  # an uncompressed chunk cut short: the records that fit
-                        inner = []
+                        inner: list[tuple[dict[str, memoryview], memoryview, int]] = []
                         with contextlib.suppress(ValueError, struct.error):
                             inner.extend(_records(data))  # keeps the records read before the cut
                         yield from self._messages_of(inner, conns)
@@ -349,7 +349,9 @@ class Ros1LinearContainer:
         infos = list(self.topics().values())
         if not infos:
             return (None, None)
-        return (min(i.first_ns for i in infos), max(i.last_ns for i in infos))
+        firsts = [i.first_ns for i in infos if i.first_ns is not None]  # all set by the counting pass
+        lasts = [i.last_ns for i in infos if i.last_ns is not None]
+        return (min(firsts, default=None), max(lasts, default=None))
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
         wanted = set(topics)

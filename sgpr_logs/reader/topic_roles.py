@@ -83,7 +83,8 @@ def _tf_with_sibling(topics: dict[str, TopicInfo], name: str) -> tuple[str, ...]
     other = {"tf": "tf_static", "tf_static": "tf"}.get(leaf)
     sibling = f"{ns}/{other}" if other else None
     found = sibling is not None and sibling in topics and topics[sibling].msgtype == TF_MESSAGE
-    return tuple(sorted({name, sibling} if found else {name}, key=lambda t: t.endswith("tf_static")))
+    names = {name, sibling} if found and sibling is not None else {name}
+    return tuple(sorted(names, key=lambda t: t.endswith("tf_static")))
 
 
 def resolve_roles(topics: dict[str, TopicInfo], opts, require_cloud: bool = True) -> TopicRoles:

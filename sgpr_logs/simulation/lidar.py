@@ -237,7 +237,7 @@ class Lidar:
         cfg = self.cfg
         R = T_map_lidar[:3, :3]
         o = T_map_lidar[:3, 3]
-        nray = self.dirs.shape[0]
+        nray = int(self.dirs.shape[0])  # an int, so rng.random(nray) types as an array
         dirs_map = _times(self.dirs, R.T)
         reach = cfg.max_range_m
         best_t = np.full(nray, np.inf)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -189,7 +190,7 @@ class LogWriter:
             from mcap.writer import CompressionType, IndexType, Writer
 
             self._fh = open(self.tmp, "wb")
-            self._w = Writer(
+            self._w: Any = Writer(  # mcap's Writer here, rosbags' rosbag1 Writer for bag
                 self._fh,
                 chunk_size=4 * 1024 * 1024,
                 compression=CompressionType.ZSTD,
@@ -200,7 +201,7 @@ class LogWriter:
                 import mcap.writer
 
                 self._saved_zstd = mcap.writer.zstandard
-                mcap.writer.zstandard = _ZstdLevel(self.zstd_level)
+                mcap.writer.zstandard = _ZstdLevel(self.zstd_level)  # type: ignore[assignment]  # a stand-in
             self._w.start(profile="ros2", library=_LIBRARY)
             self._channels: dict[str, int] = {}
             for topic in _TOPIC_ORDER:
@@ -212,10 +213,10 @@ class LogWriter:
                     topic=topic, message_encoding="cdr", schema_id=sid, metadata=meta
                 )
         else:
-            from rosbags.rosbag1 import Writer
+            from rosbags.rosbag1 import Writer as BagWriter
 
-            self._w = Writer(self.tmp)
-            self._w.set_compression(Writer.CompressionFormat.LZ4)
+            self._w = BagWriter(self.tmp)
+            self._w.set_compression(BagWriter.CompressionFormat.LZ4)
             self._w.open()
             self._conns = {}
             for topic in _TOPIC_ORDER:

@@ -523,7 +523,7 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
         painter.rect(x0, y0, x1, y1, sc.PARKING if paved else sc.TERRAIN, 0.15)
         if style == "park":
             _park_block(b, painter, brng, x0, y0, x1, y1, sides)
-            drives = [[] for _ in sides]
+            drives: list[list[tuple]] = [[] for _ in sides]
         else:
             fill = {
                 "residential": _residential_side,
