@@ -906,7 +906,7 @@ def _run_detection(
             evaluation["ground_truth"] = kfs.gt_source
 
     files: list[Path] = []
-    if write:
+    if stage_dir is not None:
         with timer("write"):
             files = _write_outputs(
                 stage_dir,
@@ -939,7 +939,7 @@ def _run_detection(
         "log_duration_s": float((stamps[-1] - stamps[0]) * 1e-9) if n else 0.0,
         "ground_truth": kfs.gt_source,
     }
-    if write:
+    if stage_dir is not None:
         from sgpr_logs.writers.results_dir import write_json
 
         files.append(write_json(stage_dir / "run.json", {**summary, "versions": versions()}))
@@ -1000,7 +1000,7 @@ def _write_outputs(
             "model": str(getattr(model, "source", "") or cfg.weights or "default"),
             "frame_id": fixed_frame,
         }
-        common = dict(
+        common: dict[str, Any] = dict(
             frame_id=fixed_frame,
             stamps_ns=stamps,
             poses=poses,

@@ -8,6 +8,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from sgpr_logs.errors import LabelError, MessageDecodeError, SgprError, TopicError
 from sgpr_logs.reader.cloud_notes import CloudNotes
@@ -84,7 +85,7 @@ class Log:
             self.role_error = TopicError(exc.message, path=self.path, topic=exc.topic, option=exc.option)
             with contextlib.suppress(TopicError):  # the roles that do not need the failed one, for `info`
                 self.partial_roles = resolve_roles(container.topics(), options, require_cloud=False)
-        self._first_cloud = None
+        self._first_cloud: Any = None  # a decoded PointCloud2 (rosbags or foxglove message class)
         self._warned_zero = False
         self._decoded_any = False  # whether scan_of has decoded a cloud yet
         self._notes = CloudNotes(self.path)  # what decoding left out, warned once per topic
@@ -136,7 +137,7 @@ class Log:
         for raw in self.container.messages(topics):
             yield from samples_of(raw, self.container.decode(raw))
 
-    def _pose_sampler(self) -> Callable[[RawMessage, object], Iterator[PoseSample]]:
+    def _pose_sampler(self) -> Callable[[RawMessage, object], list[PoseSample]]:
         """(raw, decoded message) -> its pose samples, stamped by the configured stamp source;
         a topic with zero header stamps is warned about once per stream."""
         use_log = self.options.stamp_source == "log"
@@ -148,7 +149,7 @@ class Log:
                 warned.add(topic)
                 log.warning("%s: %s has zero header stamps; using log time", self.path, topic)
 
-        def samples_of(raw: RawMessage, msg) -> Iterator[PoseSample]:
+        def samples_of(raw: RawMessage, msg) -> list[PoseSample]:
             msgtype = raw.msgtype or types[raw.topic].msgtype
             return pose_samples(msg, msgtype, raw.topic, raw.log_time_ns, use_log, zero_stamp)
 
@@ -194,7 +195,7 @@ class Log:
             if raw.topic == cloud_topic:
                 msg = self._decode_cloud(raw, index)
                 if msg is not None:
-                    frame = str(msg.header.frame_id).lstrip("/")  # type: ignore[attr-defined]
+                    frame = str(msg.header.frame_id).lstrip("/")
                     yield CloudMessage(raw, msg, index, self._stamp(msg, raw), frame, point_count(msg))
                 index += 1
                 continue

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from sgpr_logs.errors import printable
 from sgpr_logs.reader.containers import TopicInfo
@@ -88,7 +89,7 @@ class LogInfo:
 def build_info(log) -> LogInfo:
     start, end = log.container.time_range()
     roles = log._roles
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
     if roles is not None:
         msg = log.first_cloud()
         if msg is not None:

@@ -11,8 +11,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import RawMessage, TopicInfo, normalize_msgtype, require_regular_file
@@ -54,7 +55,7 @@ class McapContainer:
         self.verify_crc = verify_crc
         self.kind = kind
         self.path = path
-        self._stores: dict[tuple[str, str], object] = {}  # (encoding, msgtype) -> type store
+        self._stores: dict[tuple[str, str], Any] = {}  # (encoding, msgtype) -> type store
         self._known: dict[str, set[str]] = {"cdr": set(), "ros1": set()}
         self._warned: set[Path | tuple[Path, str | int]] = set()
         self._chunk_lengths: dict[Path, dict[int, int]] = {}  # file -> chunk offset -> length
@@ -278,7 +279,7 @@ class McapContainer:
                 ", ".join(map(str, sorted(orphans))),
             )
 
-    def _batches(self, f: Path) -> Iterator[list]:
+    def _batches(self, f: Path) -> Generator[list, None, None]:
         from sgpr_logs.reader.mcap_records import scan_batches
 
         with f.open("rb") as fh:

@@ -25,7 +25,7 @@ import threading
 import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from sgpr_logs.reader.file_maps import populated_map
 
@@ -172,7 +172,7 @@ def _decompress(compression: str, data: memoryview, size: int) -> memoryview:
     raise ValueError(f"unsupported chunk compression {compression!r}")
 
 
-def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
+def _chunk_records(body: memoryview, verify_crc: bool) -> list[MessageRecord | ChannelRecord | SchemaRecord]:
     (
         _start,
         _end,
@@ -191,7 +191,7 @@ def _chunk_records(body: memoryview, verify_crc: bool) -> Iterator:
         raise ValueError(f"chunk holds {len(data)} bytes, its header says {size}")
     if verify_crc and crc and zlib.crc32(data) != crc:
         raise ValueError("chunk CRC mismatch")
-    out = []
+    out: list[MessageRecord | ChannelRecord | SchemaRecord] = []
     i = 0
     while i < size:
         op, length = _OP_LEN.unpack_from(data, i)
@@ -291,6 +291,7 @@ def _next_batch(
                 if len(body) < length:
                     raise McapDamageError(good, f"the file ends inside a record of {length} bytes")
                 view = memoryview(body)
+            batch: list[Any]
             try:
                 if op == OP_CHUNK:
                     batch = _chunk_records(view, verify_crc)

@@ -109,7 +109,7 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def atomic_write(target: str | Path, mode: str = "w", **open_kwargs: Any) -> Iterator[IO]:
+def atomic_write(target: str | Path, mode: str = "w", **open_kwargs: Any) -> Iterator[IO[Any]]:
     """`open(target, mode)` that only appears under its name once closed without error."""
     if mode not in ("w", "wb"):
         raise ValueError("atomic_write supports modes 'w' and 'wb'")

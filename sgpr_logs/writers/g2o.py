@@ -73,7 +73,7 @@ def read_g2o(path: str | Path) -> PoseGraph:
     """Parse VERTEX_SE3:QUAT / EDGE_SE3:QUAT / FIX lines; anything else is an error."""
     vertices: dict[int, np.ndarray] = {}
     edges = []
-    fixed = []
+    fixed: list[int] = []
     for n, line in enumerate(Path(path).read_text().splitlines(), 1):
         parts = line.split()
         if not parts:

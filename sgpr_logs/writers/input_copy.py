@@ -39,7 +39,7 @@ class InputRecords:
 
             reader = make_reader(self._file, validate_crcs=True)
             reader.get_summary()  # a truncated file fails here: footer or summary unreadable
-            self._leading = [("metadata", m) for m in reader.iter_metadata()]
+            self._leading: list[tuple[str, Any]] = [("metadata", m) for m in reader.iter_metadata()]
             self._leading += [("attachment", a) for a in reader.iter_attachments()]
             self._reader = reader
         except Exception as exc:  # any failure of a damaged file: read it linearly

@@ -25,7 +25,7 @@ import logging
 import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any
 
 import numpy as np
 import pandas as pd
@@ -263,7 +263,7 @@ def _register_ours(writer, schemas: dict[str, tuple[str, bytes]]) -> dict[str, i
 
 
 def _write(
-    stream: BinaryIO,
+    stream: IO[bytes],
     messages: Iterator[tuple[int, str, bytes]],
     schemas: dict[str, tuple[str, bytes]],
     metadata: dict[str, str],

@@ -101,7 +101,7 @@ def read_manifest(folder: Path) -> dict[str, Any] | None:
 
 
 def _files_under(folder: Path) -> list[str]:
-    out = []
+    out: list[str] = []
     for root, dirs, files in os.walk(folder):
         dirs.sort()
         rel = Path(root).relative_to(folder)
