@@ -259,6 +259,7 @@ class Ros1LinearContainer:
         self.kind = "ros1 bag (no index: read linearly)"
         self._store = get_typestore(Stores.EMPTY)
         self._warned = False
+        self._skipped = 0  # damaged connection / message records passed over
         self._topics: dict[str, TopicInfo] | None = None
         with path.open("rb") as fh:
             if fh.read(len(ROS1_MAGIC) + 1) != ROS1_MAGIC + b"\n":
@@ -298,16 +299,29 @@ class Ros1LinearContainer:
                 yield from self._messages_of(inner, conns)
 
     def _messages_of(self, records, conns) -> Iterator[tuple[str, str, int, memoryview]]:
+        """Messages of whole records; a record whose own fields are damaged is skipped (a warning)."""
         for h, d, _ in records:
-            kind = h["op"][0]
-            if kind == OP_CONNECTION:
-                self._connection(h, d, conns)
-            elif kind == OP_MSG_DATA:
+            try:
+                kind = h["op"][0]
+                if kind == OP_CONNECTION:
+                    self._connection(h, d, conns)
+                    continue
+                if kind != OP_MSG_DATA:
+                    continue
                 (cid,) = _U32.unpack(h["conn"])
                 sec, nsec = struct.unpack("<II", h["time"])
-                if cid in conns:
-                    topic, msgtype = conns[cid]
-                    yield topic, msgtype, sec * 1_000_000_000 + nsec, d
+            except (ValueError, KeyError, IndexError, struct.error) as exc:
+                self._skipped += 1
+                if self._skipped == 1:
+                    log.warning(
+                        "%s: skipped a damaged bag record (%s); messages it describes may be missing",
+                        self.path,
+                        exc,
+                    )
+                continue
+            if cid in conns:
+                topic, msgtype = conns[cid]
+                yield topic, msgtype, sec * 1_000_000_000 + nsec, d
 
     def _connection(self, header, data, conns) -> None:
         from rosbags.typesys import TypesysError, get_types_from_msg

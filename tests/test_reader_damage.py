@@ -1,0 +1,60 @@
+"""Damaged logs found by benchmarks/fuzz_logs.py, each cut down to a small constructed case."""
+
+from __future__ import annotations
+
+import logging
+import struct
+
+from sgpr_logs.reader.containers import ROS1_MAGIC
+from sgpr_logs.reader.ros1_linear import Ros1LinearContainer
+
+STRING_DEF = "string data\n"
+
+
+def _field(name: str, value: bytes) -> bytes:
+    item = name.encode() + b"=" + value
+    return struct.pack("<I", len(item)) + item
+
+
+def _record(fields: bytes, data: bytes) -> bytes:
+    return struct.pack("<I", len(fields)) + fields + struct.pack("<I", len(data)) + data
+
+
+def _connection(cid: int, topic: str, data: bytes | None = None) -> bytes:
+    header = _field("op", b"\x07") + _field("conn", struct.pack("<I", cid)) + _field("topic", topic.encode())
+    if data is None:
+        data = _field("type", b"std_msgs/String") + _field("md5sum", b"0" * 32)
+        data += _field("message_definition", STRING_DEF.encode())
+    return _record(header, data)
+
+
+def _message(cid: int, sec: int, text: bytes) -> bytes:
+    header = _field("op", b"\x02") + _field("conn", struct.pack("<I", cid))
+    header += _field("time", struct.pack("<II", sec, 0))
+    return _record(header, struct.pack("<I", len(text)) + text)
+
+
+def test_linear_ros1_reader_skips_a_connection_whose_fields_are_cut(tmp_path, caplog):
+    """A bit flip left a connection record's data ending inside a field length (struct.error)."""
+    bag = tmp_path / "damaged.bag"
+    bad = _connection(0, "/broken", data=_field("type", b"std_msgs/String") + b"\x05\x00")
+    bag.write_bytes(
+        ROS1_MAGIC + b"\n" + bad + _connection(1, "/chatter") + _message(1, 5, b"hi") + _message(0, 6, b"x")
+    )
+    with caplog.at_level(logging.WARNING):
+        topics = Ros1LinearContainer(bag).topics()
+    assert list(topics) == ["/chatter"] and topics["/chatter"].count == 1
+    assert caplog.text.count("skipped a damaged bag record") == 1
+
+
+def test_linear_ros1_reader_skips_a_message_without_its_time_field(tmp_path, caplog):
+    bag = tmp_path / "damaged.bag"
+    no_time = _record(_field("op", b"\x02") + _field("conn", struct.pack("<I", 0)), b"\x00" * 4)
+    short_conn = _record(_field("op", b"\x02") + _field("conn", b"\x00") + _field("time", bytes(8)), b"")
+    bag.write_bytes(
+        ROS1_MAGIC + b"\n" + _connection(0, "/chatter") + no_time + short_conn + _message(0, 7, b"a")
+    )
+    with caplog.at_level(logging.WARNING):
+        topics = Ros1LinearContainer(bag).topics()
+    assert topics["/chatter"].count == 1 and topics["/chatter"].first_ns == 7_000_000_000
+    assert "skipped a damaged bag record" in caplog.text
