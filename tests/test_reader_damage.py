@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import struct
+import warnings
 
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sgpr_logs.errors import MessageDecodeError
 from sgpr_logs.reader.containers import ROS1_MAGIC
+from sgpr_logs.reader.foxglove_pointcloud import decode_foxglove_pointcloud
 from sgpr_logs.reader.ros1_linear import Ros1LinearContainer
 
 STRING_DEF = "string data\n"
@@ -58,3 +66,32 @@ def test_linear_ros1_reader_skips_a_message_without_its_time_field(tmp_path, cap
         topics = Ros1LinearContainer(bag).topics()
     assert topics["/chatter"].count == 1 and topics["/chatter"].first_ns == 7_000_000_000
     assert "skipped a damaged bag record" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("point_stride", "1e400"),  # json reads inf: int(inf) is an OverflowError
+        ("timestamp", '{"sec": 1e400}'),
+        ("fields", '[{"name": "x", "offset": -1e400, "type": 7}]'),
+        ("pose", '{"orientation": {"x": 1e400}}'),
+    ],
+)
+def test_foxglove_pointcloud_with_infinite_numbers_is_a_decode_error(key, value):
+    msg = {"timestamp": {"sec": 1, "nsec": 0}, "frame_id": "lidar", "point_stride": 12, "data": ""}
+    msg["fields"] = [{"name": n, "offset": 4 * i, "type": 7} for i, n in enumerate("xyz")]
+    text = json.dumps({k: v for k, v in msg.items() if k != key})[:-1] + f', "{key}": {value}}}'
+    with pytest.raises(MessageDecodeError, match=r"foxglove\.PointCloud"):
+        decode_foxglove_pointcloud(text.encode())
+
+
+def test_foxglove_pointcloud_pose_with_huge_quaternion_is_normalised_without_overflow():
+    quat = {"x": 1e308, "y": 1e308, "z": 0.0, "w": 0.0}
+    msg = {"timestamp": {"sec": 1, "nsec": 0}, "frame_id": "l", "point_stride": 12, "data": "", "fields": []}
+    msg["pose"] = {"position": {"x": 1.0, "y": 0.0, "z": 0.0}, "orientation": quat}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cloud = decode_foxglove_pointcloud(json.dumps(msg).encode())
+    expected = Rotation.from_quat([1.0, 1.0, 0.0, 0.0]).as_matrix()
+    np.testing.assert_allclose(cloud.origin[:3, :3], expected, atol=1e-12)
+    np.testing.assert_allclose(cloud.origin[:3, 3], [1.0, 0.0, 0.0])

@@ -86,11 +86,13 @@ def _origin(pose) -> np.ndarray | None:
     q = pose.get("orientation") or {}
     t = np.array([float(p.get(k, 0.0)) for k in "xyz"])
     quat = np.array([float(q.get(k, 0.0)) for k in "xyzw"])
-    norm = float(np.linalg.norm(quat))
-    if norm == 0.0:
-        quat, norm = np.array([0.0, 0.0, 0.0, 1.0]), 1.0
-    if not np.all(np.isfinite(t)) or not np.isfinite(norm):
+    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(quat)):
         raise ValueError("pose is not finite")
+    scale = float(np.abs(quat).max())  # scaled first: components near 1e308 would overflow the norm
+    if scale == 0.0:
+        quat, scale = np.array([0.0, 0.0, 0.0, 1.0]), 1.0
+    quat = quat / scale
+    norm = float(np.linalg.norm(quat))
     from scipy.spatial.transform import Rotation
 
     T = np.eye(4)
@@ -113,7 +115,7 @@ def decode_foxglove_pointcloud(data: bytes | memoryview) -> FoxglovePointCloud:
         payload = base64.b64decode(obj.get("data") or "", validate=True)
         origin = _origin(obj.get("pose"))
         frame = str(obj.get("frame_id", ""))
-    except (ValueError, TypeError, KeyError, AttributeError, binascii.Error) as exc:
+    except (ValueError, TypeError, KeyError, AttributeError, OverflowError, binascii.Error) as exc:
         raise MessageDecodeError(f"cannot decode {FOXGLOVE_POINTCLOUD} JSON: {exc}") from None
     if stride <= 0 and payload:
         raise MessageDecodeError(f"{FOXGLOVE_POINTCLOUD} has point_stride {stride} for {len(payload)} bytes")
