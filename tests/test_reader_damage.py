@@ -6,6 +6,7 @@ import json
 import logging
 import struct
 import warnings
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from sgpr_logs.errors import MessageDecodeError
 from sgpr_logs.reader.containers import ROS1_MAGIC
 from sgpr_logs.reader.foxglove_pointcloud import decode_foxglove_pointcloud
+from sgpr_logs.reader.pose_messages import ODOMETRY, pose_samples
 from sgpr_logs.reader.ros1_linear import Ros1LinearContainer
 
 STRING_DEF = "string data\n"
@@ -95,3 +97,21 @@ def test_foxglove_pointcloud_pose_with_huge_quaternion_is_normalised_without_ove
     expected = Rotation.from_quat([1.0, 1.0, 0.0, 0.0]).as_matrix()
     np.testing.assert_allclose(cloud.origin[:3, :3], expected, atol=1e-12)
     np.testing.assert_allclose(cloud.origin[:3, 3], [1.0, 0.0, 0.0])
+
+
+def _odometry(quat: tuple[float, float, float, float]):
+    v = SimpleNamespace
+    pose = v(position=v(x=1.0, y=2.0, z=3.0), orientation=v(x=quat[0], y=quat[1], z=quat[2], w=quat[3]))
+    return v(
+        header=v(stamp=v(sec=4, nanosec=5), frame_id="odom"), child_frame_id="base_link", pose=v(pose=pose)
+    )
+
+
+def test_pose_with_huge_quaternion_is_normalised_without_overflow():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        (sample,) = pose_samples(_odometry((0.0, 0.0, 1e308, 1e308)), ODOMETRY, "/odom", 9, False)
+        assert pose_samples(_odometry((0.0, 0.0, float("inf"), 1.0)), ODOMETRY, "/odom", 9, False) == []
+        assert pose_samples(_odometry((0.0, 0.0, 0.0, 0.0)), ODOMETRY, "/odom", 9, False) == []
+    np.testing.assert_allclose(sample.rotation_xyzw, [0.0, 0.0, 2**-0.5, 2**-0.5], atol=1e-15)
+    assert sample.stamp_ns == 4_000_000_005 and sample.child_frame == "base_link"

@@ -31,11 +31,14 @@ def _stamp_ns(header) -> int:
 def _sample(stamp_ns: int, parent: str, child: str, t, q, topic: str, is_static: bool) -> PoseSample | None:
     translation = np.array([t.x, t.y, t.z], dtype=np.float64)
     quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    norm = float(np.linalg.norm(quat))
-    if not np.isfinite(norm) or norm < 1e-9 or not np.isfinite(translation).all():
+    if not np.isfinite(quat).all() or not np.isfinite(translation).all():
         return None
+    scale = float(np.abs(quat).max())  # scaled first: components near 1e308 would overflow the norm
+    if scale < 1e-9:
+        return None
+    norm = float(np.linalg.norm(quat / scale))
     return PoseSample(
-        stamp_ns, frame_name(parent), frame_name(child), translation, quat / norm, topic, is_static
+        stamp_ns, frame_name(parent), frame_name(child), translation, quat / scale / norm, topic, is_static
     )
 
 
