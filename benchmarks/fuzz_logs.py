@@ -129,6 +129,60 @@ def _cut_mcap(src: Path, dst: Path, clouds: int) -> None:
         w.finish()
 
 
+def _foxglove_mcap(src: Path, dst: Path, clouds: int) -> None:
+    """The first clouds of a simulated MCAP as JSON foxglove.PointCloud, other messages kept (CDR)."""
+    import base64
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from sgpr_logs.reader.foxglove_pointcloud import NUMERIC_TO_POINTFIELD
+
+    to_numeric = {v: k for k, v in NUMERIC_TO_POINTFIELD.items()}
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    schema = {"title": "foxglove.PointCloud", "type": "object"}
+    with src.open("rb") as fh, dst.open("wb") as out:
+        w = Writer(out)
+        w.start(profile="", library="fuzz seed")
+        fox = w.register_schema("foxglove.PointCloud", "jsonschema", json.dumps(schema).encode())
+        sids: dict[int, int] = {}
+        cids: dict[int, int] = {}
+        seen = 0
+        for sch, channel, message in make_reader(fh).iter_messages():
+            data = message.data
+            if sch.name.endswith("PointCloud2"):
+                seen += 1
+                if seen > clouds:
+                    break
+                msg = store.deserialize_cdr(data, "sensor_msgs/msg/PointCloud2")
+                fields = [
+                    {"name": f.name, "offset": f.offset, "type": to_numeric[f.datatype]} for f in msg.fields
+                ]
+                stamp = {"sec": msg.header.stamp.sec, "nsec": msg.header.stamp.nanosec}
+                pose = {
+                    "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                }
+                obj = {
+                    "timestamp": stamp,
+                    "frame_id": msg.header.frame_id,
+                    "pose": pose,
+                    "point_stride": msg.point_step,
+                    "fields": fields,
+                    "data": base64.b64encode(msg.data.tobytes()).decode(),
+                }
+                data = json.dumps(obj).encode()
+                if channel.id not in cids:
+                    cids[channel.id] = w.register_channel(channel.topic, "json", fox)
+            elif channel.id not in cids:
+                if sch.id not in sids:
+                    sids[sch.id] = w.register_schema(sch.name, sch.encoding, sch.data)
+                cids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sids[sch.id])
+            w.add_message(cids[channel.id], message.log_time, data, message.publish_time)
+        w.finish()
+
+
 def _plain_bag(src: Path, dst: Path) -> None:
     """The same ROS 1 bag with uncompressed chunks, so that records inside chunks can be hit."""
     from rosbags.rosbag1 import Reader, Writer
@@ -166,8 +220,11 @@ def prepare_seeds(work: Path, use_real: bool = True) -> list[SeedLog]:
         _plain_bag(seeds / "sim.bag", seeds / "sim_plain.bag")
     if not (seeds / "town_cut.mcap").exists():
         _cut_mcap(REPO / "sample_logs" / "town.mcap", seeds / "town_cut.mcap", clouds=6)
+    if not (seeds / "foxglove.mcap").exists():
+        _foxglove_mcap(seeds / "sim.mcap", seeds / "foxglove.mcap", clouds=20)
     out += [
         SeedLog("sim.mcap", "mcap", seeds / "sim.mcap", 3.0),
+        SeedLog("foxglove.mcap", "mcap", seeds / "foxglove.mcap", 1.0),
         SeedLog("sim.bag", "ros1", seeds / "sim.bag", 1.5),
         SeedLog("sim_plain.bag", "ros1", seeds / "sim_plain.bag", 2.0),
         SeedLog("town_cut.mcap", "mcap", seeds / "town_cut.mcap", 1.0),
@@ -256,7 +313,8 @@ def make_case(
     """Copy a seed log into case_dir/in and mutate it; deterministic in (seed, index)."""
     rng = random.Random(f"sgpr-fuzz/{seed}/{index}")
     log = rng.choices(seeds, weights=[s.weight for s in seeds])[0]
-    run_detect = "detect" in commands and ("info" not in commands or rng.random() < detect_share)
+    draw = rng.random()  # drawn always: the same case whatever --commands says
+    run_detect = "detect" in commands and ("info" not in commands or draw < detect_share)
     cmds = tuple(c for c in commands if c != "detect" or run_detect)
     mutation = pick_mutator(rng, log.kind)
     target = case_dir / "in" / log.path.name
@@ -282,6 +340,7 @@ def run_case(
     timeout: float,
     work: Path,
     keep_dir: Path | None,
+    replay: str = "",
 ) -> CaseResult:
     t0 = time.perf_counter()
     case_dir = work / f"case-{index}"
@@ -323,7 +382,7 @@ def run_case(
         info = {
             **result.__dict__,
             "seed": seed,
-            "replay": f"python benchmarks/fuzz_logs.py --seed {seed} --replay {index}",
+            "replay": f"python benchmarks/fuzz_logs.py --seed {seed} --replay {index}{replay}",
             "command": f"sgpr-logs {result.runs[-1]['command']} {dst / 'in' / target.name}",
         }
         (dst / "case.json").write_text(json.dumps(info, indent=1, default=str) + "\n")
@@ -345,19 +404,27 @@ def run_fuzz(
     work: Path | None = None,
     first: int = 0,
     use_real: bool = True,
+    only: tuple[str, ...] = (),
 ) -> list[CaseResult]:
     """Run cases first..first+cases-1; failing ones are copied to out_dir (when given)."""
     own = work is None
     work = Path(tempfile.mkdtemp(prefix="sgpr-fuzz-")) if own else work
     try:
-        seeds = prepare_seeds(work, use_real)
+        seeds = [s for s in prepare_seeds(work, use_real) if not only or s.name in only]
+        replay = f" --commands {','.join(commands)} --detect-share {detect_share}"
+        replay += f" --only {','.join(only)}" if only else ""
+        replay += "" if use_real else " --no-real"
+        if not seeds:
+            raise SystemExit(f"no seed log named {', '.join(only)}")
         cases_dir = work / "cases"
         cases_dir.mkdir(exist_ok=True)
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
         with ThreadPoolExecutor(max(1, jobs)) as pool:
             futures = [
-                pool.submit(run_case, seeds, seed, i, commands, detect_share, timeout, cases_dir, out_dir)
+                pool.submit(
+                    run_case, seeds, seed, i, commands, detect_share, timeout, cases_dir, out_dir, replay
+                )
                 for i in range(first, first + cases)
             ]
             return [f.result() for f in futures]
@@ -405,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=None, help="folder for seeds and cases (default: temporary)")
     ap.add_argument("--replay", type=int, default=None, help="run this one case and print its output")
     ap.add_argument("--no-real", action="store_true", help="simulated and sample seeds only")
+    ap.add_argument("--only", default="", help="comma-separated seed logs to use (names as in the report)")
     ap.add_argument("--results", type=Path, default=None, help="write every case as a JSON line here")
     args = ap.parse_args(argv)
     commands = tuple(c for c in args.commands.split(",") if c)
@@ -423,6 +491,7 @@ def main(argv: list[str] | None = None) -> int:
         args.work,
         first,
         not args.no_real,
+        tuple(n for n in args.only.split(",") if n),
     )
     if args.replay is not None:
         print(json.dumps(results[0].__dict__, indent=1, default=str))

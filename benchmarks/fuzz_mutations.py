@@ -362,11 +362,48 @@ def pc2_mutate(data: bytes, ros1: bool, plan: tuple[str, Callable[[int], int], s
 # ---------------------------------------------------------------- content rewrites
 
 
-def _content_plan(rng: random.Random, topics: list[str]) -> dict:
+JSON_VALUES = (float("inf"), float("-inf"), -1, 0, 2**64, -(2**63), 1.5, "x", "FLOAT64", None, [], {}, True)
+
+
+def json_plan(rng: random.Random) -> tuple[int, object]:
+    """Which leaf of a JSON message to change (index into its sorted leaves) and the new value."""
+    return rng.randrange(1 << 16), rng.choice((*JSON_VALUES, "<drop>"))
+
+
+def json_mutate(data: bytes, plan: tuple[int, object]) -> bytes:
+    """One leaf of a JSON message (foxglove.PointCloud) set to a nasty value or removed."""
+    import json
+
+    obj = json.loads(data)
+    leaves: list[tuple[object, object]] = []
+
+    def walk(node) -> None:
+        items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+        for key, value in items:
+            if key == "data" and isinstance(value, str):
+                leaves.append((node, key))
+                continue
+            leaves.append((node, key))
+            walk(value)
+
+    walk(obj)
+    if not leaves:
+        return data
+    node, key = leaves[plan[0] % len(leaves)]
+    if plan[1] == "<drop>":
+        node.pop(key)  # type: ignore[union-attr]
+    else:
+        node[key] = plan[1]  # type: ignore[index]
+    return json.dumps(obj).replace("-Infinity", "-1e400").replace("Infinity", "1e400").encode()
+
+
+def _content_plan(rng: random.Random, topics: list[str], clouds: list[str]) -> dict:
     what = rng.choice(("pc2", "pc2", "pc2", "topic", "type", "drop", "duplicate", "stamps"))
-    plan: dict = {"what": what, "topic": rng.choice(topics) if topics else "", "all": rng.random() < 0.6}
+    pool = clouds if what == "pc2" and clouds else topics
+    plan: dict = {"what": what, "topic": rng.choice(pool) if pool else "", "all": rng.random() < 0.6}
     if what == "pc2":
         plan["pc2"] = pc2_plan(rng)
+        plan["json"] = json_plan(rng)
     elif what in ("topic", "type"):
         plan["name"] = random_name(rng)
     elif what == "drop":
@@ -378,7 +415,9 @@ def _content_plan(rng: random.Random, topics: list[str]) -> dict:
 
 def _describe(plan: dict) -> str:
     extra = {
-        "pc2": lambda: f"{plan['pc2'][0]} {plan['pc2'][2]}",
+        "pc2": lambda: (
+            f"{plan['pc2'][0]} {plan['pc2'][2]} (JSON: leaf {plan['json'][0]} = {plan['json'][1]!r})"
+        ),
         "topic": lambda: f"-> {plan['name']!r}",
         "type": lambda: f"-> {plan['name']!r}",
         "drop": lambda: f"{plan['share']:.0%}",
@@ -389,14 +428,19 @@ def _describe(plan: dict) -> str:
     return f"{plan['what']} {extra} on {plan['topic']!r} ({scope})"
 
 
-def _apply_messages(rng: random.Random, msgs: list[list], plan: dict, ros1: bool, is_cloud) -> list[list]:
+def _apply_messages(
+    rng: random.Random, msgs: list[list], plan: dict, ros1: bool, clouds: set[str], json_topics: set[str]
+) -> list[list]:
     """msgs: [topic, log_time, data]; a content plan applied in place (topic/type renames excluded)."""
     idx = [k for k, m in enumerate(msgs) if m[0] == plan["topic"]]
     if not idx:
         return msgs
     chosen = idx if plan["all"] else [rng.choice(idx)]
     what = plan["what"]
-    if what == "pc2" and is_cloud(plan["topic"]):
+    if what == "pc2" and plan["topic"] in json_topics:
+        for k in chosen:
+            msgs[k][2] = json_mutate(msgs[k][2], plan["json"])
+    elif what == "pc2" and plan["topic"] in clouds:
         for k in chosen:
             msgs[k][2] = pc2_mutate(msgs[k][2], ros1, plan["pc2"])
     elif what == "drop":
@@ -435,14 +479,15 @@ def mcap_rewrite(rng: random.Random, path: Path, kind: str) -> str:
             channels[channel.id] = channel
             msgs.append([channel.topic, message.log_time, message.data, channel.id])
     topics = sorted({c.topic for c in channels.values()})
-    plan = _content_plan(rng, topics)
     cloud_topics = {
         c.topic
         for c in channels.values()
-        if c.schema_id in schemas and schemas[c.schema_id].name.endswith("PointCloud2")
+        if c.schema_id in schemas and schemas[c.schema_id].name.endswith(("PointCloud2", "PointCloud"))
     }
+    json_topics = {c.topic for c in channels.values() if c.message_encoding == "json"}
+    plan = _content_plan(rng, topics, sorted(cloud_topics))
     if plan["what"] not in ("topic", "type"):
-        msgs = _apply_messages(rng, msgs, plan, False, cloud_topics.__contains__)
+        msgs = _apply_messages(rng, msgs, plan, False, cloud_topics, json_topics)
     opts = dict(
         compression=rng.choice((CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE)),
         use_chunking=rng.random() < 0.8,

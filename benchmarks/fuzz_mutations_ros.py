@@ -33,10 +33,10 @@ def ros1_rewrite(rng: random.Random, path: Path, kind: str) -> str:
         conns = list(reader.connections)
         msgs = [[c.topic, t, bytes(d), c.id] for c, t, d in reader.messages()]
     topics = sorted({c.topic for c in conns})
-    plan = _content_plan(rng, topics)
     clouds = {c.topic for c in conns if c.msgtype.endswith("PointCloud2")}
+    plan = _content_plan(rng, topics, sorted(clouds))
     if plan["what"] not in ("topic", "type"):
-        msgs = _apply_messages(rng, msgs, plan, True, clouds.__contains__)
+        msgs = _apply_messages(rng, msgs, plan, True, clouds, set())
     comp = rng.choice((None, "BZ2", "LZ4"))
     tmp = path.with_name("rewrite.tmp")
     w = Writer(tmp)
