@@ -115,3 +115,39 @@ def test_pose_with_huge_quaternion_is_normalised_without_overflow():
         assert pose_samples(_odometry((0.0, 0.0, 0.0, 0.0)), ODOMETRY, "/odom", 9, False) == []
     np.testing.assert_allclose(sample.rotation_xyzw, [0.0, 0.0, 2**-0.5, 2**-0.5], atol=1e-15)
     assert sample.stamp_ns == 4_000_000_005 and sample.child_frame == "base_link"
+
+
+def test_indexed_ros1_bag_does_not_give_another_topics_message_for_a_damaged_record(tmp_path, caplog):
+    """A message record whose op became 'connection': the index entry of /a must not yield /b's message."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from sgpr_logs.reader.rosbags_container import RosbagsContainer
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    path = tmp_path / "two.bag"
+    with Writer(path) as w:
+        a = w.add_connection("/a", "std_msgs/msg/String", typestore=store)
+        b = w.add_connection("/b", "std_msgs/msg/String", typestore=store)
+        w.write(
+            a,
+            1,
+            store.serialize_ros1(store.types["std_msgs/msg/String"](data="from a"), "std_msgs/msg/String"),
+        )
+        w.write(
+            b,
+            2,
+            store.serialize_ros1(store.types["std_msgs/msg/String"](data="from b"), "std_msgs/msg/String"),
+        )
+    data = bytearray(path.read_bytes())
+    first_msg = data.index(b"op=\x02")  # the first message record in the (uncompressed) chunk is /a's
+    data[first_msg + 3] = 0x07
+    path.write_bytes(bytes(data))
+    bag = RosbagsContainer(path, kind="ros1 bag")
+    with caplog.at_level(logging.WARNING):
+        only_a = list(bag.messages(["/a"]))
+        both = list(bag.messages(["/a", "/b"]))
+    bag.close()
+    assert only_a == []
+    assert [(m.topic, bytes(m.data)[4:]) for m in both] == [("/b", b"from b")]
+    assert "point at a message of another connection" in caplog.text

@@ -195,8 +195,11 @@ def indexed_batches(fh: BinaryIO, reader, connections: list) -> Iterator[list[In
     recent: dict[tuple[int, int] | None, memoryview] = {}
     batch: list[IndexedMessage] = []
     u32 = _U32.unpack_from
+    strays = 0  # index entries whose record is a message of another connection (damage)
+    # Each entry with its connection id; the key keeps heapq.merge's order (stable on ties).
+    entries = [[(e, c.id) for e in reader.indexes[c.id]] for c in connections]
     try:
-        for entry in heapq.merge(*[reader.indexes[c.id] for c in connections]):
+        for entry, cid in heapq.merge(*entries, key=_entry_key):
             if entry.chunk_pos != current:
                 chunk = reader.chunks[entry.chunk_pos]
                 where = windows.get(entry.chunk_pos)
@@ -234,13 +237,28 @@ def indexed_batches(fh: BinaryIO, reader, connections: list) -> Iterator[list[In
                 pos = start + dlen
             if op != OP_MSG_DATA:
                 raise ValueError(f"the index points at no message in the chunk at byte {chunk.datapos}")
-            batch.append((connmap[u32(header["conn"])[0]], entry.time, buf[start : start + dlen]))
+            if u32(header["conn"])[0] != cid:
+                strays += 1
+                continue
+            batch.append((connmap[cid], entry.time, buf[start : start + dlen]))
     except Exception:
         if batch:
             yield batch  # the messages before the damage; the error follows on the next step
         raise
+    finally:
+        if strays:
+            log.warning(
+                "%s: %d index entries point at a message of another connection (a damaged chunk); "
+                "skipped them",
+                getattr(fh, "name", "bag"),
+                strays,
+            )
     if batch:
         yield batch
+
+
+def _entry_key(item: tuple) -> object:
+    return item[0]
 
 
 def indexed_messages(fh: BinaryIO, reader, connections: list) -> Iterator[IndexedMessage]:
