@@ -151,3 +151,29 @@ def test_indexed_ros1_bag_does_not_give_another_topics_message_for_a_damaged_rec
     assert only_a == []
     assert [(m.topic, bytes(m.data)[4:]) for m in both] == [("/b", b"from b")]
     assert "point at a message of another connection" in caplog.text
+
+
+def test_ros1_bag_naming_a_cloud_type_with_another_definition_is_a_decode_error(tmp_path):
+    """A connection typed sensor_msgs/PointCloud2 whose definition is Point's: no AttributeError."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from sgpr_logs.reader.rosbags_container import RosbagsContainer
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    point_def, point_md5 = store.generate_msgdef("geometry_msgs/msg/Point")
+    path = tmp_path / "renamed.bag"
+    with Writer(path) as w:
+        conn = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", msgdef=point_def, md5sum=point_md5)
+        w.write(conn, 1, struct.pack("<ddd", 1.0, 2.0, 3.0))  # a Point
+    bag = RosbagsContainer(path, kind="ros1 bag")
+    (raw,) = list(bag.messages(["/points"]))
+    with pytest.raises(
+        MessageDecodeError, match=r"defines sensor_msgs/msg/PointCloud2 without the field\(s\) header"
+    ):
+        bag.decode(raw)
+    bag.close()
+    linear = Ros1LinearContainer(path)
+    (raw,) = list(linear.messages(["/points"]))
+    with pytest.raises(MessageDecodeError, match="without the field"):
+        linear.decode(raw)

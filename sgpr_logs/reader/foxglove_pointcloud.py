@@ -88,10 +88,11 @@ def _origin(pose) -> np.ndarray | None:
     quat = np.array([float(q.get(k, 0.0)) for k in "xyzw"])
     if not np.all(np.isfinite(t)) or not np.all(np.isfinite(quat)):
         raise ValueError("pose is not finite")
-    scale = float(np.abs(quat).max())  # scaled first: components near 1e308 would overflow the norm
+    scale = float(np.abs(quat).max())
     if scale == 0.0:
         quat, scale = np.array([0.0, 0.0, 0.0, 1.0]), 1.0
-    quat = quat / scale
+    if scale > 1e150:  # scaled first only here: components near 1e308 would overflow the norm
+        quat = quat / scale
     norm = float(np.linalg.norm(quat))
     from scipy.spatial.transform import Rotation
 

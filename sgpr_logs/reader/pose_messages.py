@@ -17,6 +17,28 @@ TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 POSE_TYPES = (ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED, TRANSFORM_STAMPED)
 TF_TOPICS = ("/tf", "/tf_static")
+# Top-level fields the decoders read, by type: a bag may name a type whose definition is another's.
+DECODED_FIELDS: dict[str, tuple[str, ...]] = {
+    POINTCLOUD2: ("header", "height", "width", "fields", "is_bigendian", "point_step", "row_step", "data"),
+    ODOMETRY: ("header", "child_frame_id", "pose"),
+    POSE_STAMPED: ("header", "pose"),
+    POSE_COV_STAMPED: ("header", "pose"),
+    TRANSFORM_STAMPED: ("header", "child_frame_id", "transform"),
+    TF_MESSAGE: ("transforms",),
+}
+
+
+def definition_mismatch(fielddefs: dict, msgtype: str) -> str | None:
+    """Why a type store's definition of a decoded type lacks fields the decoders read, else None."""
+    want = DECODED_FIELDS.get(msgtype)
+    if want is None or msgtype not in fielddefs:
+        return None
+    have = [name for name, _ in fielddefs[msgtype][1]]
+    missing = [name for name in want if name not in have]
+    if not missing:
+        return None
+    fields = ", ".join(have) or "none"
+    return f"the log defines {msgtype} without the field(s) {', '.join(missing)} (its fields: {fields})"
 
 
 def frame_name(frame_id: str) -> str:
@@ -33,12 +55,13 @@ def _sample(stamp_ns: int, parent: str, child: str, t, q, topic: str, is_static:
     quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
     if not np.isfinite(quat).all() or not np.isfinite(translation).all():
         return None
-    scale = float(np.abs(quat).max())  # scaled first: components near 1e308 would overflow the norm
-    if scale < 1e-9:
+    if float(np.abs(quat).max()) > 1e150:  # scaled first only here: near 1e308 the norm would overflow
+        quat = quat / float(np.abs(quat).max())
+    norm = float(np.linalg.norm(quat))
+    if norm < 1e-9:
         return None
-    norm = float(np.linalg.norm(quat / scale))
     return PoseSample(
-        stamp_ns, frame_name(parent), frame_name(child), translation, quat / scale / norm, topic, is_static
+        stamp_ns, frame_name(parent), frame_name(child), translation, quat / norm, topic, is_static
     )
 
 

@@ -27,6 +27,7 @@ from typing import BinaryIO
 from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import ROS1_MAGIC, RawMessage, TopicInfo, normalize_msgtype
 from sgpr_logs.reader.file_maps import populated_map
+from sgpr_logs.reader.pose_messages import definition_mismatch
 
 log = logging.getLogger(__name__)
 
@@ -394,6 +395,8 @@ class Ros1LinearContainer:
 
         if raw.msgtype not in self._store.fielddefs:
             raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
+        if (why := definition_mismatch(self._store.fielddefs, raw.msgtype)) is not None:
+            raise MessageDecodeError(why, path=self.path, topic=raw.topic)
         try:
             return self._store.deserialize_ros1(raw.data, raw.msgtype)
         except (SerdeError, ValueError, IndexError, KeyError) as exc:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import RawMessage, TopicInfo
+from sgpr_logs.reader.pose_messages import definition_mismatch
 
 log = logging.getLogger(__name__)
 
@@ -198,6 +199,8 @@ class RosbagsContainer:
         store = self._store
         if raw.msgtype not in store.fielddefs:
             raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
+        if (why := definition_mismatch(store.fielddefs, raw.msgtype)) is not None:
+            raise MessageDecodeError(why, path=self.path, topic=raw.topic)
         try:
             if self._encoding == "cdr":
                 return store.deserialize_cdr(raw.data, raw.msgtype)
