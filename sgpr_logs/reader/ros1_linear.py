@@ -22,11 +22,12 @@ import os
 import struct
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from sgpr_logs.errors import LogReadError, MessageDecodeError
 from sgpr_logs.reader.containers import ROS1_MAGIC, RawMessage, TopicInfo, normalize_msgtype
 from sgpr_logs.reader.file_maps import populated_map
+from sgpr_logs.reader.pose_messages import definition_mismatch
 
 log = logging.getLogger(__name__)
 
@@ -195,8 +196,11 @@ def indexed_batches(fh: BinaryIO, reader, connections: list) -> Iterator[list[In
     recent: dict[tuple[int, int] | None, memoryview] = {}
     batch: list[IndexedMessage] = []
     u32 = _U32.unpack_from
+    strays = 0  # index entries whose record is a message of another connection (damage)
+    # Each entry with its connection id; the key keeps heapq.merge's order (stable on ties).
+    entries = [[(e, c.id) for e in reader.indexes[c.id]] for c in connections]
     try:
-        for entry in heapq.merge(*[reader.indexes[c.id] for c in connections]):
+        for entry, cid in heapq.merge(*entries, key=_entry_key):
             if entry.chunk_pos != current:
                 chunk = reader.chunks[entry.chunk_pos]
                 where = windows.get(entry.chunk_pos)
@@ -234,13 +238,28 @@ def indexed_batches(fh: BinaryIO, reader, connections: list) -> Iterator[list[In
                 pos = start + dlen
             if op != OP_MSG_DATA:
                 raise ValueError(f"the index points at no message in the chunk at byte {chunk.datapos}")
-            batch.append((connmap[u32(header["conn"])[0]], entry.time, buf[start : start + dlen]))
+            if u32(header["conn"])[0] != cid:
+                strays += 1
+                continue
+            batch.append((connmap[cid], entry.time, buf[start : start + dlen]))
     except Exception:
         if batch:
             yield batch  # the messages before the damage; the error follows on the next step
         raise
+    finally:
+        if strays:
+            log.warning(
+                "%s: %d index entries point at a message of another connection (a damaged chunk); "
+                "skipped them",
+                getattr(fh, "name", "bag"),
+                strays,
+            )
     if batch:
         yield batch
+
+
+def _entry_key(item: tuple[Any, int]) -> Any:
+    return item[0]
 
 
 def indexed_messages(fh: BinaryIO, reader, connections: list) -> Iterator[IndexedMessage]:
@@ -259,6 +278,7 @@ class Ros1LinearContainer:
         self.kind = "ros1 bag (no index: read linearly)"
         self._store = get_typestore(Stores.EMPTY)
         self._warned = False
+        self._skipped = 0  # damaged connection / message records passed over
         self._topics: dict[str, TopicInfo] | None = None
         with path.open("rb") as fh:
             if fh.read(len(ROS1_MAGIC) + 1) != ROS1_MAGIC + b"\n":
@@ -298,16 +318,29 @@ class Ros1LinearContainer:
                 yield from self._messages_of(inner, conns)
 
     def _messages_of(self, records, conns) -> Iterator[tuple[str, str, int, memoryview]]:
+        """Messages of whole records; a record whose own fields are damaged is skipped (a warning)."""
         for h, d, _ in records:
-            kind = h["op"][0]
-            if kind == OP_CONNECTION:
-                self._connection(h, d, conns)
-            elif kind == OP_MSG_DATA:
+            try:
+                kind = h["op"][0]
+                if kind == OP_CONNECTION:
+                    self._connection(h, d, conns)
+                    continue
+                if kind != OP_MSG_DATA:
+                    continue
                 (cid,) = _U32.unpack(h["conn"])
                 sec, nsec = struct.unpack("<II", h["time"])
-                if cid in conns:
-                    topic, msgtype = conns[cid]
-                    yield topic, msgtype, sec * 1_000_000_000 + nsec, d
+            except (ValueError, KeyError, IndexError, struct.error) as exc:
+                self._skipped += 1
+                if self._skipped == 1:
+                    log.warning(
+                        "%s: skipped a damaged bag record (%s); messages it describes may be missing",
+                        self.path,
+                        exc,
+                    )
+                continue
+            if cid in conns:
+                topic, msgtype = conns[cid]
+                yield topic, msgtype, sec * 1_000_000_000 + nsec, d
 
     def _connection(self, header, data, conns) -> None:
         from rosbags.typesys import TypesysError, get_types_from_msg
@@ -364,6 +397,8 @@ class Ros1LinearContainer:
 
         if raw.msgtype not in self._store.fielddefs:
             raise MessageDecodeError(f"unknown message type {raw.msgtype!r}", path=self.path, topic=raw.topic)
+        if (why := definition_mismatch(self._store.fielddefs, raw.msgtype)) is not None:
+            raise MessageDecodeError(why, path=self.path, topic=raw.topic)
         try:
             return self._store.deserialize_ros1(raw.data, raw.msgtype)
         except (SerdeError, ValueError, IndexError, KeyError) as exc:
