@@ -1,5 +1,5 @@
-"""Time the geometric check per query: the single-pair path (as `detect` ran it before) against the
-batched one (`estimate_relative_poses`), on real shortlists: each query's 20 best SG-PR matches.
+"""Time the geometric check per query (`estimate_relative_poses`, what `detect` runs) on real
+shortlists, each query's 20 best SG-PR matches, against the same check called pair by pair.
 
     python benchmarks/bench_geometry.py                                  # sample_logs/town.mcap
     python benchmarks/bench_geometry.py --log drive.mcap --queries 100   # any log with ground truth
@@ -8,9 +8,11 @@ batched one (`estimate_relative_poses`), on real shortlists: each query's 20 bes
 Keyframe graphs are built once per log (cached in scratch/bench_geometry/); the shortlists come from
 the shipped model with detect's exclusion windows (30 s and 30 m of travel). Both paths check the
 same pairs with detect's defaults (2D, 100 hypotheses, seeds (0, q, m)) and end with the pose as a
-quaternion, as `pipeline._geometry` does. Prints the graph sizes, whether the two paths agree pair by
-pair, and the best of `--repeats` runs in ms per query (wall and process CPU) for each path and their
-ratio; also the batched path with queries on 2 threads.
+quaternion, as `pipeline._geometry` does. There is one implementation: pair by pair means
+`estimate_relative_pose`, the batched check with one match, so the comparison shows what batching
+a shortlist saves and that a pair's result does not depend on its batch (poses within 1e-9).
+Prints the graph sizes, the pairs that differ, and the best of `--repeats` runs in ms per query
+(wall and process CPU) for each path and their ratio; also the batched path on 2 threads.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def shortlists(ks: KeyframeSet, cfg: DetectConfig, k: int, n_queries: int) -> Sh
 
 
 def per_pair(ks: KeyframeSet, lists: Shortlists, cfg: DetectConfig) -> list[list[RelativePose]]:
-    """The path `detect` took before: one check per pair, one quaternion per posed row."""
+    """One check per pair (a batch of one), one quaternion per posed row."""
     out = []
     for q, ms in lists:
         rs = []
@@ -145,12 +147,12 @@ def main() -> None:
     w_thr, c_thr, thr = best_time(lambda: batched(ks, lists, cfg, workers=2), args.repeats)
     accepted = sum(r.ok for rs in old for r in rs)
     print(
-        f"pairs {n_pairs}, accepted {accepted}; pairs that differ from the per-pair path: "
+        f"pairs {n_pairs}, accepted {accepted}; pairs that differ from pair-by-pair checks: "
         f"batched {disagreements(old, new)}, batched on 2 threads {disagreements(old, thr)}"
     )
     n = len(lists)
     for name, w, c in (
-        ("per-pair (before)", w_old, c_old),
+        ("pair by pair", w_old, c_old),
         ("batched", w_new, c_new),
         ("batched, 2 threads", w_thr, c_thr),
     ):

@@ -1,5 +1,5 @@
 """Relative pose of a match from two graphs: known transforms, outliers, look-alikes, determinism,
-and the batched check (one query, many matches) against the single-pair reference."""
+batches (one query, many matches); the oracle tests are in tests/test_geometry_oracle.py."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sgpr_logs.geometry_check import RelativePose, estimate_relative_pose, estimate_relative_poses
+from sgpr_logs.geometry_check import estimate_relative_pose, estimate_relative_poses
 
 
 @dataclass(frozen=True)
@@ -119,15 +119,6 @@ def _random_graph(rng, n: int, n_classes: int, offset: int = 0) -> G:
     return G(rng.integers(0, n_classes, n) + offset, xyz)
 
 
-def _same(a: RelativePose, b: RelativePose) -> None:
-    assert (a.ok, a.inliers) == (b.ok, b.inliers)
-    if np.isnan(a.T_query_match).all():
-        assert np.isnan(b.T_query_match).all() and np.isnan(b.residual)
-    else:
-        assert np.abs(a.T_query_match - b.T_query_match).max() < 1e-9
-        assert b.residual == pytest.approx(a.residual, rel=1e-9, abs=1e-12)
-
-
 def _match_set(rng, query: G, n: int) -> list[G]:
     """Revisits at known offsets, neighbours a few metres on, unrelated places, tiny, empty and
     class-disjoint graphs: the mix one query's shortlist holds."""
@@ -147,31 +138,8 @@ def _match_set(rng, query: G, n: int) -> list[G]:
     return out
 
 
-@pytest.mark.parametrize("case", range(12))
-def test_batched_check_equals_the_single_pair_check(case: int) -> None:
-    rng = np.random.default_rng(100 + case)
-    n_q = [0, 1, 3, 8, 15, 30, 45, 60, 80, 100, 25, 50][case]
-    query = _random_graph(rng, n_q, int(rng.integers(3, 14)))
-    if case % 3 == 0:  # a tilted sensor: the check works in each graph's gravity frame
-        tilt = Rotation.from_euler("xy", rng.uniform(-4, 4, 2), degrees=True).as_matrix()
-        query = G(query.classes, query.centroids @ tilt, gravity_rotation=tilt)
-    matches = _match_set(rng, query, 24)
-    seeds = [(case, 7, m) for m in range(len(matches))]
-    opts = dict(
-        inlier_m=float(rng.choice([0.5, 1.0])),
-        iterations=int(rng.choice([20, 100, 300])),  # 300: more than one scoring chunk in the reference
-        min_inliers=int(rng.choice([3, 6, 8])),
-        min_inlier_ratio=float(rng.choice([0.0, 0.3])),
-        max_offset_m=[None, 2.75][case % 2],
-    )
-    batched = estimate_relative_poses(query, matches, seeds, mode="2d", **opts)
-    assert len(batched) == len(matches)
-    for g, seed, b in zip(matches, seeds, batched, strict=True):
-        _same(estimate_relative_pose(query, g, mode="2d", seed=seed, **opts), b)
-
-
 def test_batched_check_covers_successes_and_failures() -> None:
-    """The equality test above would be weak if every pair failed (or passed): count both."""
+    """The shortlists the tests use hold both outcomes: checks that only ever fail (or pass) prove little."""
     outcomes = []
     for case in range(12):
         rng = np.random.default_rng(100 + case)
@@ -211,50 +179,15 @@ def test_a_pair_does_not_depend_on_its_batch() -> None:
             assert np.allclose(other.T_query_match, whole[k].T_query_match, rtol=0, atol=1e-9, equal_nan=True)
 
 
-def _two_point_ties(n_cases: int):
-    """Places where only two same-class nodes can agree, about equally far apart in both graphs:
-    the pose and its turn by 180 degrees about their midpoint fit exactly equally well."""
-    for case in range(n_cases):
-        rng = np.random.default_rng(case)
-        xq = np.c_[rng.uniform(-30, 30, (8, 2)), rng.uniform(-1, 2, 8)]
-        xm = np.c_[rng.uniform(-30, 30, (8, 2)), rng.uniform(-1, 2, 8)]
-        cq = np.r_[0, 0, rng.integers(1, 4, 6)]
-        cm = np.r_[0, 0, cq[2:5], rng.integers(4, 6, 3)]
-        gap = np.linalg.norm(xq[0, :2] - xq[1, :2]) + rng.uniform(-0.5, 0.5)
-        ang = rng.uniform(0, 2 * np.pi)
-        xm[1, :2] = xm[0, :2] + gap * np.array([np.cos(ang), np.sin(ang)])
-        yield G(cq, xq), G(cm, xm), case
-
-
-def test_exact_ties_are_broken_as_the_single_pair_check_breaks_them(monkeypatch) -> None:
-    import sgpr_logs.geometry_check as gc
-
-    def differing() -> int:
-        n = 0
-        for query, match, case in _two_point_ties(15):
-            seeds = [(case, k) for k in range(6)]
-            batched = estimate_relative_poses(query, [match] * 6, seeds, min_inliers=2)
-            for seed, b in zip(seeds, batched, strict=True):
-                a = estimate_relative_pose(query, match, min_inliers=2, seed=seed)
-                n += (a.ok, a.inliers) != (b.ok, b.inliers) or not np.allclose(
-                    a.T_query_match, b.T_query_match, atol=1e-9, equal_nan=True
-                )
-        return n
-
-    assert differing() == 0
-    monkeypatch.setattr(gc, "_TIE_M2", 0.0)  # no exact rescoring: rounding alone picks the pose
-    assert differing() > 0  # so these are real ties
-
-
 def test_memory_bound_splits_the_scoring_without_changing_results(monkeypatch) -> None:
-    import sgpr_logs.geometry_check as gc
+    import sgpr_logs.geometry.ransac as gr
 
     rng = np.random.default_rng(4)
     query = _random_graph(rng, 40, 6)
     matches = _match_set(rng, query, 12)
     seeds = [(0, 2, m) for m in range(12)]
     whole = estimate_relative_poses(query, matches, seeds)
-    monkeypatch.setattr(gc, "_MAX_SCORES", 1000)  # about one pair per pass
+    monkeypatch.setattr(gr, "MAX_SCORES", 1000)  # about one pair per pass
     for a, b in zip(whole, estimate_relative_poses(query, matches, seeds), strict=True):
         assert (a.ok, a.inliers) == (b.ok, b.inliers)
         assert np.allclose(a.T_query_match, b.T_query_match, rtol=0, atol=1e-9, equal_nan=True)
@@ -263,11 +196,15 @@ def test_memory_bound_splits_the_scoring_without_changing_results(monkeypatch) -
 def test_batched_3d_mode_and_empty_batches() -> None:
     rng = np.random.default_rng(2)
     cls, xq = _scene(40)
-    matches = [_revisit(xq, cls, _transform(25, [1, 1, 0.2]), rng, 0.05, 0.3, 10), _random_graph(rng, 30, 12)]
+    T = _transform(25, [1, 1, 0.2])
+    matches = [_revisit(xq, cls, T, rng, 0.05, 0.3, 10), _random_graph(rng, 30, 12)]
     seeds = [(0, 0, 1), (0, 0, 2)]
-    batched = estimate_relative_poses(G(cls, xq), matches, seeds, mode="3d")
-    for g, seed, b in zip(matches, seeds, batched, strict=True):
-        _same(estimate_relative_pose(G(cls, xq), g, mode="3d", seed=seed), b)
+    found, unrelated = estimate_relative_poses(G(cls, xq), matches, seeds, mode="3d")
+    assert found.ok and np.allclose(found.T_query_match, T, atol=0.1)
+    assert not unrelated.ok
+    alone = estimate_relative_pose(G(cls, xq), matches[0], mode="3d", seed=seeds[0])
+    assert alone.inliers == found.inliers
+    assert np.allclose(alone.T_query_match, found.T_query_match, rtol=0, atol=1e-9)
     assert estimate_relative_poses(G(cls, xq), [], []) == []
     with pytest.raises(ValueError, match="seeds"):
         estimate_relative_poses(G(cls, xq), matches, seeds[:1])

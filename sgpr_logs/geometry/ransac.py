@@ -58,7 +58,9 @@ def draw_samples(
     return np.bincount(hv, minlength=len(pairs)), iq[hv, hd], jm[hv, hd]
 
 
-def hypotheses(pq: np.ndarray, pm: np.ndarray, iq: np.ndarray, jm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def hypotheses(
+    pq: np.ndarray, pm: np.ndarray, iq: np.ndarray, jm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Rotation (H, D, D) and translation (H, D) mapping match points onto query points, from
     each sample's D pairs: in 2D the yaw between the two sides and the shift of their midpoints,
     in 3D Kabsch on the three pairs."""

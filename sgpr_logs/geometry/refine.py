@@ -27,7 +27,9 @@ def rotate(rot: np.ndarray, cols: Sequence[np.ndarray]) -> list[np.ndarray]:
     return out
 
 
-def _fit(w: np.ndarray, src: list[np.ndarray], dst: list[np.ndarray], V: int) -> tuple[np.ndarray, np.ndarray]:
+def _fit(
+    w: np.ndarray, src: list[np.ndarray], dst: list[np.ndarray], V: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Kabsch per pair: R, t minimising |R src + t - dst| over the points of each pair `w`
     (closed form with atan2 in 2D, SVD in 3D)."""
     dim = len(src)
@@ -37,11 +39,13 @@ def _fit(w: np.ndarray, src: list[np.ndarray], dst: list[np.ndarray], V: int) ->
     a = [x - c[w] for x, c in zip(src, cs, strict=True)]
     g = [x - c[w] for x, c in zip(dst, cd, strict=True)]
     if dim == 2:
-        ang = np.arctan2(np.bincount(w, a[0] * g[1] - a[1] * g[0], V), np.bincount(w, a[0] * g[0] + a[1] * g[1], V))
+        cross, dot = a[0] * g[1] - a[1] * g[0], a[0] * g[0] + a[1] * g[1]
+        ang = np.arctan2(np.bincount(w, cross, V), np.bincount(w, dot, V))
         c, s = np.cos(ang), np.sin(ang)
         rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
     else:
-        h = np.stack([np.stack([np.bincount(w, a[i] * g[j], V) for j in range(dim)], -1) for i in range(dim)], -2)
+        rows = [[np.bincount(w, a[i] * g[j], V) for j in range(dim)] for i in range(dim)]
+        h = np.stack([np.stack(r, -1) for r in rows], -2)  # cross-covariance per pair
         u, _, vt = np.linalg.svd(h)
         d = np.sign(np.linalg.det(np.einsum("hji,hkj->hik", vt, u)))
         d[d == 0] = 1.0
