@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from sgpr_logs.geometry.correspondences import Batch, exclusive_cumsum, gravity
+from sgpr_logs.geometry.correspondences import Batch, exclusive_cumsum, gravity, sum_squares
 from sgpr_logs.geometry.ransac import draw_samples, hypotheses, pick_best, score_hypotheses
 from sgpr_logs.geometry.refine import refine, rotate
 
@@ -129,15 +129,12 @@ def estimate_relative_poses(
     if dim == 2:
         T2[:, 2, 3] = _median_per_pair(xq[qrow, 2] - xm[mrow, 2], w, n_in)
         moved.append(xm[mrow, 2] + T2[w, 2, 3])
-    sq = None
-    for k in range(3):
-        r = xq[qrow, k] - moved[k]
-        sq = r * r if sq is None else sq + r * r
+    sq = sum_squares([xq[qrow, k] - moved[k] for k in range(3)])
     residual = np.sqrt(np.bincount(w, sq, V) / np.maximum(n_in, 1))
     Gq = np.eye(4)
     Gq[:3, :3] = gravity(query_graph)
     Gm = np.tile(np.eye(4), (V, 1, 1))
-    Gm[:, :3, :3] = np.stack([gravity(match_graphs[p]) for p in pairs])
+    Gm[:, :3, :3] = np.stack([gravity(match_graphs[int(p)]) for p in pairs])
     T = Gq.T @ T2 @ Gm  # back from the gravity-aligned frames to the sensor frames
     for v in np.flatnonzero(n_in > 0):
         p, k = int(pairs[v]), int(n_in[v])

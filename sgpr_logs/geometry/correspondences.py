@@ -33,6 +33,14 @@ def ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.repeat(starts - exclusive_cumsum(lengths), lengths) + np.arange(total)
 
 
+def sum_squares(cols: Sequence[np.ndarray]) -> np.ndarray:
+    """x0 * x0 + x1 * x1 + ..., left to right (the order fixes the rounding of every distance)."""
+    acc = cols[0] * cols[0]
+    for x in cols[1:]:
+        acc = acc + x * x
+    return acc
+
+
 def segment_argmin(d: np.ndarray, seg_off: np.ndarray, seg_len: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per contiguous segment the smallest value and the first position holding it (argmin's tie rule)."""
     low = np.minimum.reduceat(d, seg_off)

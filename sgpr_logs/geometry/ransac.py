@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sgpr_logs.geometry.correspondences import Batch, exclusive_cumsum
+from sgpr_logs.geometry.correspondences import Batch, exclusive_cumsum, sum_squares
 
 MAX_SCORES = 1 << 21  # (hypothesis, correspondence) distances per scoring pass: 16 MB
 TIE_M2 = 1e-7  # m^2: hypotheses whose squared errors differ by less than this are tied
@@ -20,11 +20,7 @@ TIE_M2 = 1e-7  # m^2: hypotheses whose squared errors differ by less than this a
 
 def _lengths(cols: Sequence[np.ndarray], i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """|x_i - x_j| for coordinate columns `cols`, as sqrt(dx * dx + dy * dy [+ dz * dz])."""
-    acc = None
-    for x in cols:
-        d = x[i] - x[j]
-        acc = d * d if acc is None else acc + d * d
-    return np.sqrt(acc)
+    return np.sqrt(sum_squares([x[i] - x[j] for x in cols]))
 
 
 def draw_samples(
@@ -92,13 +88,8 @@ def _distance_terms(b: Batch, rot: np.ndarray, t: np.ndarray) -> tuple[np.ndarra
     dim = rot.shape[1]
     q = [b.xq[b.corr_i, k] for k in range(dim)]
     m = [b.xm[b.corr_m, k] for k in range(dim)]
-    sq = None
-    for x in (*q, *m):
-        sq = x * x if sq is None else sq + x * x
+    sq, tt = sum_squares([*q, *m]), sum_squares([t[:, k] for k in range(dim)])
     one, ones = np.ones_like(q[0]), np.ones(len(rot))
-    tt = None
-    for k in range(dim):
-        tt = t[:, k] * t[:, k] if tt is None else tt + t[:, k] * t[:, k]
     if dim == 2:
         c, s = rot[:, 0, 0], rot[:, 1, 0]
         cross_f, cross_c = [q[0] * m[0] + q[1] * m[1], q[1] * m[0] - q[0] * m[1]], [-2 * c, -2 * s]

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sgpr_logs.geometry.correspondences import Batch, exclusive_cumsum, ranges, segment_argmin
+from sgpr_logs.geometry.correspondences import Batch, exclusive_cumsum, ranges, segment_argmin, sum_squares
 
 ROUNDS = 3  # associate, refit; the inlier set settles within a few rounds
 
@@ -81,10 +81,7 @@ def refine(
     kept_inl, kept_at = [], []
     for it in range(ROUNDS):
         moved = rotate(rot[cv], cm)
-        d2 = None
-        for k in range(dim):
-            e = cq[k] - (moved[k] + t[cv, k])
-            d2 = e * e if d2 is None else d2 + e * e
+        d2 = sum_squares([cq[k] - (moved[k] + t[cv, k]) for k in range(dim)])
         near, at = segment_argmin(np.sqrt(d2), sub_off, s_len)
         inl = near < inlier_m
         active &= np.bincount(sv[inl], minlength=V) >= need
