@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from sgpr_logs.detector import eligible_mask, iter_blocks
+from sgpr_logs.transforms import quats_to_matrices, relative_pose, rotation_angle_deg
 
 NEG_BINS = 1 << 20
 MAX_CURVE_ROWS = 2000
@@ -208,11 +209,6 @@ class PairAccumulator:
         return int(self.negative_hist.sum())
 
 
-def rotation_angle_deg(r: np.ndarray) -> float:
-    c = (np.trace(r) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def accepted_report(candidates: pd.DataFrame, gt_poses: np.ndarray, radius_m: float) -> dict:
     """True / false accepted loops, and the error of their estimated relative poses."""
     acc = candidates[candidates["accepted"].astype(bool)]
@@ -226,14 +222,12 @@ def accepted_report(candidates: pd.DataFrame, gt_poses: np.ndarray, radius_m: fl
         "precision": float(tp.mean()) if len(acc) else float("nan"),
     }
     if {"x", "qw"} <= set(acc.columns) and len(acc):
-        from scipy.spatial.transform import Rotation
-
         est = acc[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(float)
         has = np.isfinite(est).all(axis=1) & tp
         t_err, r_err = [], []
         for k in np.flatnonzero(has):
-            gt_rel = np.linalg.inv(gt_poses[q[k]]) @ gt_poses[m[k]]
-            r = Rotation.from_quat(est[k, 3:]).as_matrix()
+            gt_rel = relative_pose(gt_poses[q[k]], gt_poses[m[k]])
+            r = quats_to_matrices(est[k, 3:])
             t_err.append(float(np.linalg.norm(gt_rel[:3, 3] - est[k, :3])))
             r_err.append(rotation_angle_deg(gt_rel[:3, :3].T @ r))
         if t_err:

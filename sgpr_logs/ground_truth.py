@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from sgpr_logs.errors import PoseError, SgprError
+from sgpr_logs.transforms import interpolate_poses, quats_to_matrices
 
 OPTION = "--gt-frame"
 
@@ -69,8 +70,6 @@ def describe_source(src, cloud_frame: str, fmt: str | None = None) -> dict[str, 
 def interpolate_file(gt_file: Path, keyframes: pd.DataFrame):
     """Poses of a TUM (by stamp, interpolated) or KITTI (by scan index) file at the keyframes,
     and the table read."""
-    from scipy.spatial.transform import Rotation, Slerp
-
     from sgpr_logs.reader.pose_files import read_pose_file
 
     table = read_pose_file(gt_file, option="--gt-file")
@@ -85,7 +84,7 @@ def interpolate_file(gt_file: Path, keyframes: pd.DataFrame):
                 path=gt_file,
                 option="--gt-file",
             )
-        T[:, :3, :3] = Rotation.from_quat(table.quaternions[idx]).as_matrix()
+        T[:, :3, :3] = quats_to_matrices(table.quaternions[idx])
         T[:, :3, 3] = table.translations[idx]
         return T, table
     ts = table.stamps_ns.astype(np.int64)  # increasing: the reader checks
@@ -94,13 +93,7 @@ def interpolate_file(gt_file: Path, keyframes: pd.DataFrame):
         raise PoseError(
             "the ground-truth file does not cover the keyframe stamps", path=gt_file, option="--gt-file"
         )
-    t = np.clip(stamps, ts[0], ts[-1])
-    rel = (ts - ts[0]).astype(np.float64) * 1e-9
-    tq = (t - ts[0]).astype(np.float64) * 1e-9
-    for k in range(3):
-        T[:, k, 3] = np.interp(tq, rel, table.translations[:, k])
-    T[:, :3, :3] = Slerp(rel, Rotation.from_quat(table.quaternions))(tq).as_matrix()
-    return T, table
+    return interpolate_poses(ts, table.translations, table.quaternions, stamps), table
 
 
 def run_log(results_dir: Path, log: str | Path | None) -> Path:

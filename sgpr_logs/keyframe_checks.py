@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from sgpr_logs.errors import LabelError, PoseError, SgprError
+from sgpr_logs.transforms import angle_between_rad
 
 log = logging.getLogger(__name__)
 
@@ -59,8 +60,7 @@ class Motion:
             return
         step = pose[:3, 3] - self._first[:3, 3]
         self.max_distance_m = max(self.max_distance_m, float(np.sqrt(step @ step)))
-        cos = (float(np.sum(self._first[:3, :3] * pose[:3, :3])) - 1.0) / 2.0
-        self.max_angle_rad = max(self.max_angle_rad, float(np.arccos(min(1.0, max(-1.0, cos)))))
+        self.max_angle_rad = max(self.max_angle_rad, angle_between_rad(self._first[:3, :3], pose[:3, :3]))
 
     @property
     def still(self) -> bool:

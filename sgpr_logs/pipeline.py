@@ -42,6 +42,7 @@ from sgpr_logs.detector import (
     verified_confidence,
 )
 from sgpr_logs.errors import ConfigError, LabelError, PoseError, SgprError, printable
+from sgpr_logs.transforms import matrices_to_quats, poses_from, poses_to_tq, relative_pose
 from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, KEYFRAME_COLUMNS
 
 log = logging.getLogger(__name__)
@@ -188,23 +189,15 @@ class Keyframes:
 
 
 def _pose_columns(poses: np.ndarray) -> list[np.ndarray]:
-    from scipy.spatial.transform import Rotation
-
-    if len(poses) == 0:
-        return [np.zeros(0)] * 7
-    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
-    q = np.where(q[:, 3:4] < 0, -q, q)
-    return [poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3], q[:, 0], q[:, 1], q[:, 2], q[:, 3]]
+    t, q = poses_to_tq(poses)
+    return [t[:, 0], t[:, 1], t[:, 2], q[:, 0], q[:, 1], q[:, 2], q[:, 3]]
 
 
 def _pose_matrices(df: pd.DataFrame, prefix: str = "") -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    T = np.tile(np.eye(4), (len(df), 1, 1))
-    if len(df):
-        T[:, :3, :3] = Rotation.from_quat(df[[f"{prefix}q{c}" for c in "xyzw"]].to_numpy(float)).as_matrix()
-        T[:, :3, 3] = df[[f"{prefix}{c}" for c in "xyz"]].to_numpy(float)
-    return T
+    return poses_from(
+        df[[f"{prefix}{c}" for c in "xyz"]].to_numpy(float),
+        df[[f"{prefix}q{c}" for c in "xyzw"]].to_numpy(float),
+    )
 
 
 @dataclass
@@ -645,8 +638,6 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
     todo = np.arange(n) if every_row else np.flatnonzero(rows.score >= cfg.threshold)
     if not cfg.geometry_check:
         return None, pose, inliers, residual
-    from scipy.spatial.transform import Rotation
-
     progress.start("geometry", len(todo))
     todo = todo[np.argsort(rows.query[todo], kind="stable")]
     groups = np.split(todo, np.flatnonzero(np.diff(rows.query[todo])) + 1) if len(todo) else []
@@ -659,8 +650,7 @@ def _geometry(rows: Matches, kfs: Keyframes, cfg: DetectConfig, progress: Progre
     posed = np.isfinite(T).all(axis=(1, 2))
     residual[~posed] = np.nan
     if posed.any():
-        quat = Rotation.from_matrix(T[posed, :3, :3]).as_quat()
-        quat[quat[:, 3] < 0] *= -1
+        quat = matrices_to_quats(T[posed, :3, :3])
         pose[posed] = np.c_[T[posed, :3, 3], quat]
     progress.finish("geometry")
     return ok, pose, inliers, residual
@@ -986,7 +976,7 @@ def _write_outputs(
         if np.isfinite(vals).all():
             T = _pose_matrices(pd.DataFrame([vals], columns=["x", "y", "z", "qx", "qy", "qz", "qw"]))[0]
         else:  # no geometric estimate: the odometry's relative pose is the best guess
-            T = np.linalg.inv(poses[q]) @ poses[m]
+            T = relative_pose(poses[q], poses[m])
         loops.append((int(q), int(m), T))
     files.append(write_g2o(out_dir / "posegraph.g2o", poses, loops))
     if cfg.write_mcap or input_mcap is not None:

@@ -42,12 +42,9 @@ class PoseSample:
 
     def matrix(self) -> np.ndarray:
         """The 4x4 homogeneous transform."""
-        from scipy.spatial.transform import Rotation
+        from sgpr_logs.transforms import pose_from
 
-        m = np.eye(4)
-        m[:3, :3] = Rotation.from_quat(self.rotation_xyzw).as_matrix()
-        m[:3, 3] = self.translation
-        return m
+        return pose_from(self.translation, self.rotation_xyzw)
 
 
 @dataclass(frozen=True)

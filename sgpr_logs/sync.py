@@ -10,7 +10,6 @@ warning, never extrapolated.
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -19,54 +18,9 @@ import numpy as np
 
 from sgpr_logs.errors import CloudError, PoseError
 from sgpr_logs.records import PosedScan, PoseSample, Scan
+from sgpr_logs.transforms import interpolate_pose, invert, pose_matrix
 
 log = logging.getLogger(__name__)
-
-
-def _rotation(q) -> np.ndarray:
-    """The rotation matrix of a quaternion (x, y, z, w), normalised first as scipy does; plain
-    arithmetic, because scipy's Rotation costs ~50 us a call and every scan needs several."""
-    x, y, z, w = (float(v) for v in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _slerp(qa, qb, w: float) -> np.ndarray:
-    """Unit quaternion a fraction `w` of the way from qa to qb along the shorter arc (the
-    rotation scipy's Slerp gives on that interval)."""
-    a = np.asarray(qa, dtype=np.float64) / np.linalg.norm(qa)
-    b = np.asarray(qb, dtype=np.float64) / np.linalg.norm(qb)
-    d = float(a @ b)
-    if d < 0.0:
-        b, d = -b, -d
-    if d > 0.9999999:
-        q = a + w * (b - a)
-    else:
-        theta = math.acos(d)
-        q = (math.sin((1.0 - w) * theta) * a + math.sin(w * theta) * b) / math.sin(theta)
-    return q / np.linalg.norm(q)
-
-
-def _matrix(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3] = _rotation(quat_xyzw)
-    m[:3, 3] = translation
-    return m
-
-
-def invert(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    R = T[:3, :3]
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
 
 
 class PoseTrack:
@@ -179,22 +133,19 @@ class PoseTrack:
             return None
         v = self._values
         if self.static:
-            return _matrix(v[self._n - 1, :3], v[self._n - 1, 3:])
+            return pose_matrix(v[self._n - 1, :3], v[self._n - 1, 3:])
         if stamp_ns <= stamps[0]:
             if stamps[0] - stamp_ns > tolerance_ns:
                 return None
-            return _matrix(v[0, :3], v[0, 3:])
+            return pose_matrix(v[0, :3], v[0, 3:])
         if stamp_ns >= stamps[-1]:
             if stamp_ns - stamps[-1] > tolerance_ns:
                 return None
-            return _matrix(v[self._n - 1, :3], v[self._n - 1, 3:])
+            return pose_matrix(v[self._n - 1, :3], v[self._n - 1, 3:])
         i = int(np.searchsorted(stamps, stamp_ns, side="right"))
         t_a, t_b = stamps[i - 1], stamps[i]
         w = float(stamp_ns - t_a) / float(t_b - t_a)
-        T = np.eye(4)
-        T[:3, 3] = (1.0 - w) * v[i - 1, :3] + w * v[i, :3]
-        T[:3, :3] = _rotation(_slerp(v[i - 1, 3:], v[i, 3:], w))
-        return T
+        return interpolate_pose(v[i - 1, :3], v[i - 1, 3:], v[i, :3], v[i, 3:], w)
 
 
 def _add_sample(track: PoseTrack, s: PoseSample) -> None:
@@ -433,7 +384,9 @@ def _file_source(
     frame = (frame or "").lstrip("/")
     where = dict(of_lidar=not frame, file_frame=frame, frame_option=option.replace("-file", "-frame"))
     if table.stamps_ns is None:
-        mats = np.stack([_matrix(t, q) for t, q in zip(table.translations, table.quaternions, strict=True)])
+        mats = np.stack(
+            [pose_matrix(t, q) for t, q in zip(table.translations, table.quaternions, strict=True)]
+        )
         return _PoseSource(name, "file", None, tf, tol_ns, by_index=mats, **where)
     track = PoseTrack("file", frame, table.stamps_ns, table.translations, table.quaternions, source=str(path))
     return _PoseSource(name, "file", track, tf, tol_ns, **where)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sgpr_logs.errors import MessageDecodeError
+from sgpr_logs.transforms import normalise_quaternion, pose_from
 
 FOXGLOVE_POINTCLOUD = "foxglove.PointCloud"
 
@@ -86,16 +87,10 @@ def _origin(pose) -> np.ndarray | None:
     q = pose.get("orientation") or {}
     t = np.array([float(p.get(k, 0.0)) for k in "xyz"])
     quat = np.array([float(q.get(k, 0.0)) for k in "xyzw"])
-    norm = float(np.linalg.norm(quat))
-    if norm == 0.0:
-        quat, norm = np.array([0.0, 0.0, 0.0, 1.0]), 1.0
-    if not np.all(np.isfinite(t)) or not np.isfinite(norm):
+    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(quat)):
         raise ValueError("pose is not finite")
-    from scipy.spatial.transform import Rotation
-
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(quat / norm).as_matrix()
-    T[:3, 3] = t
+    unit = normalise_quaternion(quat)
+    T = pose_from(t, np.array([0.0, 0.0, 0.0, 1.0]) if unit is None else unit)
     return None if np.allclose(T, np.eye(4), rtol=0.0, atol=1e-12) else T
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from sgpr_logs.errors import PoseError
+from sgpr_logs.transforms import bad_norms, matrices_to_quats, normalise_quaternions
 
 log = logging.getLogger(__name__)
 
@@ -129,10 +130,10 @@ def _tum(p: Path, option: str, noun: str, numbers: list[int], rows: list[list[st
             path=p,
             option=option,
         )
-    quats = a[:, 4:8]
-    norms = np.linalg.norm(quats, axis=1)
-    if (norms < 1e-9).any():
-        k = int(np.argmax(norms < 1e-9))
+    quats, norms = normalise_quaternions(a[:, 4:8])
+    zero = bad_norms(norms)
+    if zero.any():
+        k = int(np.argmax(zero))
         raise PoseError(f"line {numbers[k]} holds a zero quaternion", path=p, option=option)
     far = np.abs(norms - 1.0) > QUATERNION_TOLERANCE
     if far.any():
@@ -145,12 +146,10 @@ def _tum(p: Path, option: str, noun: str, numbers: list[int], rows: list[list[st
             numbers[k],
             norms[k],
         )
-    return PoseTable(p, "tum", stamps, a[:, 1:4].copy(), quats / norms[:, None])
+    return PoseTable(p, "tum", stamps, a[:, 1:4].copy(), quats)
 
 
 def _kitti(p: Path, option: str, noun: str, numbers: list[int], a: np.ndarray) -> PoseTable:
-    from scipy.spatial.transform import Rotation
-
     m = a.reshape(-1, 3, 4)
     r = m[:, :, :3]
     ortho = np.abs(np.einsum("nji,njk->nik", r, r) - np.eye(3)).max(axis=(1, 2))
@@ -165,5 +164,5 @@ def _kitti(p: Path, option: str, noun: str, numbers: list[int], a: np.ndarray) -
             path=p,
             option=option,
         )
-    quats = Rotation.from_matrix(r).as_quat()
+    quats = matrices_to_quats(r, positive_w=False)
     return PoseTable(p, "kitti", None, m[:, :, 3].copy(), quats)

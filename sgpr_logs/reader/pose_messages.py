@@ -8,6 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from sgpr_logs.records import PoseSample
+from sgpr_logs.transforms import normalise_quaternion
 
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -30,13 +31,10 @@ def _stamp_ns(header) -> int:
 
 def _sample(stamp_ns: int, parent: str, child: str, t, q, topic: str, is_static: bool) -> PoseSample | None:
     translation = np.array([t.x, t.y, t.z], dtype=np.float64)
-    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
-    norm = float(np.linalg.norm(quat))
-    if not np.isfinite(norm) or norm < 1e-9 or not np.isfinite(translation).all():
+    quat = normalise_quaternion(np.array([q.x, q.y, q.z, q.w], dtype=np.float64))
+    if quat is None or not np.isfinite(translation).all():
         return None
-    return PoseSample(
-        stamp_ns, frame_name(parent), frame_name(child), translation, quat / norm, topic, is_static
-    )
+    return PoseSample(stamp_ns, frame_name(parent), frame_name(child), translation, quat, topic, is_static)
 
 
 def pose_samples(

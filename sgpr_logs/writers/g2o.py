@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from sgpr_logs.transforms import matrices_to_quats, pose_from, relative_pose
 from sgpr_logs.writers.atomic_files import atomic_write
 
 ODOMETRY_INFORMATION = np.diag([100.0, 100.0, 100.0, 1000.0, 1000.0, 1000.0])  # 0.1 m, ~1.8 deg
@@ -23,8 +23,7 @@ LOOP_INFORMATION = np.diag([10.0, 10.0, 10.0, 100.0, 100.0, 100.0])  # 0.3 m, ~5
 
 
 def _se3_text(T: np.ndarray) -> str:
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    q = q if q[3] >= 0 else -q  # one sign, so files are stable
+    q = matrices_to_quats(T[:3, :3])  # w >= 0: one sign, so files are stable
     vals = list(T[:3, 3]) + list(q)
     return " ".join(f"{v:.9f}" for v in vals)
 
@@ -44,7 +43,7 @@ def write_g2o(
     """Vertices from keyframe poses (N, 4, 4); odometry edges i -> i+1; loop edges (q, m, T_q_m)."""
     lines = [f"VERTEX_SE3:QUAT {i} {_se3_text(T)}" for i, T in enumerate(poses)]
     for i in range(len(poses) - 1):
-        rel = np.linalg.inv(poses[i]) @ poses[i + 1]
+        rel = relative_pose(poses[i], poses[i + 1])
         lines.append(f"EDGE_SE3:QUAT {i} {i + 1} {_se3_text(rel)} {_info_text(odometry_information)}")
     for q, m, T in loops:
         lines.append(f"EDGE_SE3:QUAT {int(q)} {int(m)} {_se3_text(T)} {_info_text(loop_information)}")
@@ -63,10 +62,7 @@ class PoseGraph:
 
 
 def _se3(vals: list[float]) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = vals[:3]
-    T[:3, :3] = Rotation.from_quat(vals[3:7]).as_matrix()
-    return T
+    return pose_from(vals[:3], vals[3:7])
 
 
 def read_g2o(path: str | Path) -> PoseGraph:

@@ -30,6 +30,7 @@ from typing import Any, BinaryIO
 import numpy as np
 import pandas as pd
 
+from sgpr_logs.transforms import matrices_to_quats
 from sgpr_logs.writers.atomic_files import atomic_write
 from sgpr_logs.writers.json_schemas import candidate_schema, foxglove_schema, schema_of, without_nulls
 
@@ -71,9 +72,7 @@ def _r(x: float, nd: int = 6) -> float | None:
 
 
 def _pose(T: np.ndarray) -> dict:
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    q = matrices_to_quats(T[:3, :3], positive_w=False)
     return {
         "position": {"x": _r(T[0, 3]), "y": _r(T[1, 3]), "z": _r(T[2, 3])},
         "orientation": {"x": _r(q[0], 9), "y": _r(q[1], 9), "z": _r(q[2], 9), "w": _r(q[3], 9)},
