@@ -19,6 +19,7 @@ import numpy as np
 
 from sgpr_logs.errors import ConfigError
 from sgpr_logs.records import PosedScan
+from sgpr_logs.transforms import cos_angle_between
 
 log = logging.getLogger(__name__)
 
@@ -120,8 +121,7 @@ class Keyframer:
             if float(step @ step) >= cfg.distance_m**2:
                 return True
         if self._cos_limit is not None:
-            # cos of the relative rotation angle: (trace(R_last^T R) - 1) / 2
-            cos_angle = (float(np.sum(last.pose[:3, :3] * pose[:3, :3])) - 1.0) / 2.0
+            cos_angle = cos_angle_between(last.pose[:3, :3], pose[:3, :3])
             if cos_angle <= self._cos_limit + 1e-12:
                 return True
         return cfg.time_s is not None and (stamp_ns - last.stamp_ns) >= cfg.time_s * 1e9

@@ -189,7 +189,12 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def cos_angle_between(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """cos of the angle of the rotation taking R_a to R_b: (trace(R_a^T R_b) - 1) / 2, without the
+    product (a per-scan test compares it with a limit, no arccos needed)."""
+    return (float(np.sum(R_a * R_b)) - 1.0) / 2.0
+
+
 def angle_between_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """The angle in radians of the rotation taking R_a to R_b (trace of R_a^T R_b, no product)."""
-    cos = (float(np.sum(R_a * R_b)) - 1.0) / 2.0
-    return float(np.arccos(min(1.0, max(-1.0, cos))))
+    """The angle in radians of the rotation taking R_a to R_b."""
+    return float(np.arccos(min(1.0, max(-1.0, cos_angle_between(R_a, R_b)))))

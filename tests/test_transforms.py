@@ -132,5 +132,6 @@ def test_relative_pose_invert_and_angles():
         expected = np.degrees(Rotation.from_matrix(rel[:3, :3]).magnitude())
         assert abs(tf.rotation_angle_deg(rel[:3, :3]) - expected) < 1e-5
         assert abs(np.degrees(tf.angle_between_rad(a[:3, :3], b[:3, :3])) - expected) < 1e-5
+        assert abs(tf.cos_angle_between(a[:3, :3], b[:3, :3]) - np.cos(np.radians(expected))) < 1e-9
     assert tf.rotation_angle_deg(np.eye(3)) == 0.0
     assert abs(tf.rotation_angle_deg(Rotation.from_euler("y", 180, degrees=True).as_matrix()) - 180) < 1e-6
