@@ -232,3 +232,16 @@ def test_tum_stamps_are_exact_nanoseconds(tmp_path: Path) -> None:
     path = tmp_path / "t.tum"
     path.write_text(text)
     np.testing.assert_array_equal(read_pose_file(path).stamps_ns, stamps)
+
+
+def test_detect_with_a_gt_file_in_the_cloud_frame_writes_every_output(
+    sample_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """No --gt-frame: the file is taken as LiDAR poses, the summary says so, and loops.mcap (whose
+    evaluation channel carries that summary, with no extrinsic to name) is written too."""
+    out, tum = sample_run
+    res = _cli("detect", str(SAMPLE), "-o", str(tmp_path / "c.sgpr"), "--gt-file", str(tum), "-q")
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+    summary = json.loads((tmp_path / "c.sgpr" / "evaluation" / "summary.json").read_text())
+    assert "assumed in the cloud frame 'lidar'" in summary["ground_truth"]["text"]
+    assert (tmp_path / "c.sgpr" / "loops.mcap").stat().st_size > 0

@@ -295,7 +295,7 @@ def test_evaluation_channel_carries_the_summary_json(sample_run: Path) -> None:
 
     def drop_nulls(v: Any) -> Any:
         if isinstance(v, dict):
-            return {k: drop_nulls(x) for k, x in v.items() if x is not None}
+            return {k: drop_nulls(x) for k, x in v.items() if x is not None and x != []}
         return v
 
     assert json.loads(msg.data) == drop_nulls(on_disk)
@@ -316,7 +316,11 @@ def test_non_finite_nodes_and_values_never_become_nulls(
     bad[3] = [0.0, 0.0, 1e308]
     graphs[4] = G(graphs[4].classes, bad)
     cand.loc[0, "residual"] = np.inf
-    summary = {"retrieval": {"f1_max": np.float32(0.5), "average_precision": np.nan}, "n": np.int64(3)}
+    summary = {
+        "retrieval": {"f1_max": np.float32(0.5), "average_precision": np.nan},
+        "n": np.int64(3),
+        "ground_truth": {"extrinsic_from": [], "frame": "lidar"},  # a file in the cloud frame
+    }
     with caplog.at_level("WARNING"):
         out = write_loops_mcap(
             tmp_path / "loops.mcap",
@@ -335,7 +339,11 @@ def test_non_finite_nodes_and_values_never_become_nulls(
     assert len(msgs[(TOPIC_SCENE, int(stamps[4]))]["entities"][0]["spheres"]) == 3
     first = msgs[(TOPIC_CANDIDATES, int(stamps[8]))]
     assert "residual" not in first and first["inliers"] == 9
-    assert msgs[(TOPIC_EVALUATION, int(stamps[-1]))] == {"retrieval": {"f1_max": 0.5}, "n": 3}
+    assert msgs[(TOPIC_EVALUATION, int(stamps[-1]))] == {
+        "retrieval": {"f1_max": 0.5},
+        "n": 3,
+        "ground_truth": {"frame": "lidar"},  # an empty list left out like a null: no item type
+    }
 
 
 def test_no_evaluation_channel_without_a_summary(tmp_path: Path) -> None:

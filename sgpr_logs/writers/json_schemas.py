@@ -89,10 +89,11 @@ def candidate_schema() -> dict:
 
 
 def without_nulls(value: Any) -> Any:
-    """Plain JSON values with every null, NaN and infinity left out (numpy scalars become numbers)."""
+    """Plain JSON values with every null, NaN and infinity left out (numpy scalars become numbers);
+    so is a field holding an empty list, whose items have no type a schema could give."""
     if isinstance(value, dict):
         out = {str(k): without_nulls(v) for k, v in value.items()}
-        return {k: v for k, v in out.items() if v is not None}
+        return {k: v for k, v in out.items() if v is not None and v != []}
     if isinstance(value, (list, tuple)):
         return [without_nulls(v) for v in value]
     if hasattr(value, "item") and not isinstance(value, (str, bytes)):  # numpy scalar
