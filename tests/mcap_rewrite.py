@@ -8,9 +8,11 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 
-def rewrite_mcap(src: Path, dst: Path, **options) -> Path:
+def rewrite_mcap(src: Path, dst: Path, rename: dict[str, str] | None = None, **options) -> Path:
     """Every schema, channel and message of `src`, in file order, written to `dst` with `options`
-    (Writer keyword arguments such as repeat_channels=False, repeat_schemas=False)."""
+    (Writer keyword arguments such as repeat_channels=False, repeat_schemas=False); `rename` maps
+    topic names (two channels may then share one)."""
+    rename = rename or {}
     options.setdefault("compression", CompressionType.ZSTD)
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
@@ -22,7 +24,7 @@ def rewrite_mcap(src: Path, dst: Path, **options) -> Path:
                 schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channel_ids:
                 channel_ids[channel.id] = writer.register_channel(
-                    channel.topic,
+                    rename.get(channel.topic, channel.topic),
                     channel.message_encoding,
                     schema_ids.get(channel.schema_id, 0),
                     channel.metadata,

@@ -239,7 +239,7 @@ def test_detect_with_a_gt_file_in_the_cloud_frame_writes_every_output(
 ) -> None:
     """No --gt-frame: the file is taken as LiDAR poses, the summary says so, and loops.mcap (whose
     evaluation channel carries that summary, with no extrinsic to name) is written too."""
-    out, tum = sample_run
+    _out, tum = sample_run
     res = _cli("detect", str(SAMPLE), "-o", str(tmp_path / "c.sgpr"), "--gt-file", str(tum), "-q")
     assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
     summary = json.loads((tmp_path / "c.sgpr" / "evaluation" / "summary.json").read_text())

@@ -321,3 +321,14 @@ def test_a_damaged_chunk_the_summary_indexes_is_skipped_and_reading_goes_on(tmp_
     assert {s for s, _, _ in got} < set(stamps)
     assert f"damaged chunk at byte {at}" in caplog.text and "read on" in caplog.text
     assert caplog.text.count("damaged chunk") == 1
+
+
+def test_a_topic_whose_channels_carry_two_types_reads_only_the_listed_type(tmp_path, caplog) -> None:
+    src = _log(tmp_path, "mcap-zstd")
+    mixed = rewrite_mcap(src, tmp_path / "mixed.mcap", rename={"/ground_truth/odom": "/lidar/points"})
+    with caplog.at_level(logging.WARNING), open_log(mixed) as log:
+        assert log.topics()["/lidar/points"].msgtype == "sensor_msgs/msg/PointCloud2"
+        assert "/lidar/points" in log.info().to_text()
+        scans = list(log.scans())
+    assert len(scans) == len(_scans(src)) == 20
+    assert "carries nav_msgs/msg/Odometry messages beside its sensor_msgs/msg/PointCloud2" in caplog.text

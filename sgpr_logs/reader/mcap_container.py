@@ -206,9 +206,28 @@ class McapContainer:
     # -- messages --------------------------------------------------------------------------
 
     def messages(self, topics: Iterable[str]) -> Iterator[RawMessage]:
+        """The topics' messages in file order. A topic carries one message type (what `topics()`
+        lists and the roles were chosen by): channels of another type on the same topic name are
+        skipped with a warning, not decoded as the listed type."""
         wanted = set(topics)
+        listed = self.topics()
+        types = {t: listed[t].msgtype for t in wanted if t in listed}
         for f in self.files:
-            yield from self._file_messages(f, wanted)
+            for raw in self._file_messages(f, wanted):
+                expected = types.get(raw.topic)
+                if expected and raw.msgtype and raw.msgtype != expected:
+                    if (f, f"type {raw.topic} {raw.msgtype}") not in self._warned:
+                        self._warned.add((f, f"type {raw.topic} {raw.msgtype}"))
+                        log.warning(
+                            "%s: topic %s carries %s messages beside its %s ones; skipped them "
+                            "(a topic holds one message type)",
+                            f,
+                            raw.topic,
+                            raw.msgtype,
+                            expected,
+                        )
+                    continue
+                yield raw
 
     def _file_messages(self, f: Path, wanted: set[str] | None) -> Iterator[RawMessage]:
         from sgpr_logs.reader.mcap_records import (
