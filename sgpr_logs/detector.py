@@ -129,21 +129,6 @@ def merge_top_k(parts: Iterable[Matches], k: int) -> Matches:
     return Matches(q[keep], mt[keep], sc[keep], rank[keep])
 
 
-def combine_orders(forward: np.ndarray, reverse: np.ndarray | None, order: str) -> np.ndarray:
-    """One score per pair from S[q, d] and S[d, q] (given already transposed to the query rows)."""
-    if order == "forward" or reverse is None:
-        return forward
-    if order == "reverse":
-        return reverse
-    if order == "mean":
-        return 0.5 * (forward + reverse)
-    if order == "min":
-        return np.minimum(forward, reverse)
-    if order == "max":
-        return np.maximum(forward, reverse)
-    raise ValueError(f"unknown score order {order!r}")
-
-
 def suppress_duplicates(
     query: np.ndarray, match: np.ndarray, score: np.ndarray, travelled_m: np.ndarray, radius_m: float
 ) -> np.ndarray:

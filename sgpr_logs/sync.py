@@ -287,7 +287,6 @@ class _PoseSource:
 
     def __post_init__(self) -> None:
         self._warned: set[str] = set()
-        self.skipped = 0
 
     def _extrinsic(self, body: str, frame: str, stamp_ns: int) -> np.ndarray | None:
         """T_body_frame from TF; identity (with one warning) when TF does not link them."""

@@ -43,12 +43,6 @@ WINDOW_GAP = 1 << 16  # "adjacent": at most this many bytes (index records) betw
 _CAN_MAP = hasattr(mmap, "MAP_SHARED") and hasattr(mmap, "PROT_READ")
 
 
-class BagDamageError(Exception):
-    def __init__(self, offset: int, why: str) -> None:
-        super().__init__(why)
-        self.offset, self.why = offset, why
-
-
 def _fields(buf: memoryview) -> dict[str, memoryview]:
     out: dict[str, memoryview] = {}
     i = 0
