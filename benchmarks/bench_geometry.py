@@ -8,7 +8,7 @@ shortlists, each query's 20 best SG-PR matches, against the same check called pa
 Keyframe graphs are built once per log (cached in scratch/bench_geometry/); the shortlists come from
 the shipped model with detect's exclusion windows (30 s and 30 m of travel). Both paths check the
 same pairs with detect's defaults (2D, 100 hypotheses, seeds (0, q, m)) and end with the pose as a
-quaternion, as `pipeline._geometry` does. There is one implementation: pair by pair means
+quaternion, as `pipeline.verification.check_rows` does. There is one implementation: pair by pair means
 `estimate_relative_pose`, the batched check with one match, so the comparison shows what batching
 a shortlist saves and that a pair's result does not depend on its batch (poses within 1e-9).
 Prints the graph sizes, the pairs that differ, and the best of `--repeats` runs in ms per query

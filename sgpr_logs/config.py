@@ -311,3 +311,38 @@ def dump_config(cfg: DetectConfig) -> str:
     import yaml
 
     return yaml.safe_dump(cfg.to_dict(), sort_keys=True, default_flow_style=False)
+
+
+def resolve_config(
+    config: DetectConfig | str | Path | dict | None, overrides: dict[str, Any]
+) -> DetectConfig:
+    """A DetectConfig from a config object / file / mapping plus keyword overrides.
+
+    Overrides named like a DetectConfig field set it; any other name is taken as a reader option
+    (`cloud_topic`, `gt_file`, ...) and goes into `read`.
+    """
+    if config is None:
+        cfg = DetectConfig()
+    elif isinstance(config, DetectConfig):
+        cfg = config
+    elif isinstance(config, dict):
+        cfg = config_from_mapping(config)
+    else:
+        cfg = load_config(config)
+    names = field_names()
+    direct = {k: v for k, v in overrides.items() if k in names and k != "read"}
+    read = {k: v for k, v in overrides.items() if k not in names}
+    allowed = reader_option_names()
+    if allowed is not None:
+        for key in read:
+            if key not in allowed:
+                raise ConfigError(
+                    f"unknown option {key!r}",
+                    option=f"a DetectConfig field or one of: {', '.join(sorted(allowed))}",
+                )
+    if "read" in overrides:
+        read = {**overrides["read"], **read}
+    cfg = cfg.replace(**direct) if direct else cfg
+    if read:
+        cfg = cfg.replace(read={**cfg.read, **{k: v for k, v in read.items() if v is not None}})
+    return cfg

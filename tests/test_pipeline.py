@@ -223,10 +223,10 @@ def test_runs_are_byte_identical(log_path: Path, tmp_path: Path) -> None:
 def test_geometry_in_worker_processes_gives_the_same_outputs(
     log_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import sgpr_logs.pipeline as pipeline
+    from sgpr_logs.pipeline import verification, workers
 
-    monkeypatch.setattr(pipeline, "GEOMETRY_MIN_PARALLEL", 1)  # fork even for this small log
-    monkeypatch.setattr(pipeline, "GEOMETRY_TASK", 7)  # several tasks, results put back in order
+    monkeypatch.setattr(verification, "GEOMETRY_MIN_PARALLEL", 1)  # fork even for this small log
+    monkeypatch.setattr(verification, "GEOMETRY_TASK", 7)  # several tasks, results put back in order
     a, b = tmp_path / "a", tmp_path / "b"
     one = run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, workers=1)
     run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
@@ -234,18 +234,18 @@ def test_geometry_in_worker_processes_gives_the_same_outputs(
     # Another process may run other BLAS kernels: the same rows and statuses, numbers within tolerance.
     assert_results_close(a, b, ("loop_candidates.csv", "keyframes.csv", "evaluation/summary.json"))
     assert_g2o_close(a / "posegraph.g2o", b / "posegraph.g2o")
-    assert pipeline._geometry_inputs is None  # the workers' inputs never touch this process
+    assert workers._in_worker == {}  # the workers' inputs never touch this process
 
 
 def test_without_fork_workers_are_threads_with_the_same_outputs(
     log_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import sgpr_logs.pipeline as pipeline
+    from sgpr_logs.pipeline import verification, workers
 
-    monkeypatch.setattr(pipeline, "GEOMETRY_MIN_PARALLEL", 1)
+    monkeypatch.setattr(verification, "GEOMETRY_MIN_PARALLEL", 1)
     a, b = tmp_path / "a", tmp_path / "b"
     run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, workers=2)
-    monkeypatch.setattr(pipeline, "_can_fork", lambda: False)  # as on macOS or Windows
+    monkeypatch.setattr(workers, "can_fork", lambda: False)  # as on macOS or Windows
     run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, workers=2)
     assert_results_close(a, b, ("loop_candidates.csv",))
 
@@ -381,11 +381,11 @@ def test_a_log_too_short_for_any_loop_still_writes_valid_outputs(log_path: Path)
 def test_column_chunking_does_not_change_the_results(
     log_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import sgpr_logs.pipeline as pipeline
+    from sgpr_logs.pipeline import retrieval
 
     a, b = tmp_path / "a", tmp_path / "b"
     run_detection(log_path, output_dir=a, stages=fake_stages(), all_queries=True, top_k=2, block_size=64)
-    monkeypatch.setattr(pipeline, "COL_BLOCK", 37)
+    monkeypatch.setattr(retrieval, "COL_BLOCK", 37)
     run_detection(log_path, output_dir=b, stages=fake_stages(), all_queries=True, top_k=2, block_size=64)
     # Other column blocks give BLAS other shapes, so a float32 score may differ in its last bit
     # (seen on another x86 machine): the same candidates and statuses, scores within tolerance.

@@ -138,7 +138,7 @@ def test_tum_stamps_are_read_to_the_nanosecond(tmp_path):
 
 
 def test_a_bad_ground_truth_file_through_detect_speaks_of_the_file(tmp_path):
-    from sgpr_logs.pipeline import _named_pose_errors
+    from sgpr_logs.pipeline.collect import _named_pose_errors
 
     msgs = [m for m in sim_messages(n_scans=3)]
     path = write_log(tmp_path / "c.mcap", "mcap", msgs)

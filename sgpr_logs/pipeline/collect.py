@@ -1,0 +1,224 @@
+"""Keyframe collection: stream the log once, keep a graph, an embedding, the pose and the stamp
+per keyframe (`Keyframes`), then check what the log gave (`keyframe_checks`)."""
+
+from __future__ import annotations
+
+import inspect
+import time
+from collections import deque
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sgpr_logs import keyframe_checks as checks
+from sgpr_logs.config import DetectConfig
+from sgpr_logs.errors import LabelError, PoseError
+from sgpr_logs.pipeline import workers
+from sgpr_logs.pipeline.keyframes import Keyframes
+from sgpr_logs.pipeline.stages import EMBED_BATCH, Progress, Stages, Timer
+
+
+def collect_keyframes(
+    path: Path, cfg: DetectConfig, stages: Stages, model, timer: Timer, progress: Progress
+) -> tuple[Keyframes, str, str]:
+    """(keyframes, fixed frame, cloud topic) of the log at `path`."""
+    with timer("read"):
+        the_log = stages.open_log(path, cfg.read)
+    cloud_topic = _role(the_log, "cloud_topic") or "the cloud topic"
+    collector = KeyframeCollector(cfg, stages, model, timer, progress)
+    try:
+        progress.start("read", _scan_count(the_log))
+        fixed_frame = collector.stream(the_log, path, cloud_topic)
+    finally:
+        progress.finish("read")
+        close = getattr(the_log, "close", None)
+        if close is not None:
+            close()
+    if collector.n_scans == 0:
+        raise PoseError(
+            "no scan could be given a pose",
+            path=path,
+            topic=cloud_topic,
+            option="--pose-topic or --pose-file",
+        )
+    kfs = collector.kfs
+    roles = _role_object(the_log)
+    pose_source, pose_option = checks.pose_description(roles)
+    ctx = checks.Context(
+        path,
+        cloud_topic,
+        pose_source,
+        pose_option,
+        str(cfg.read.get("stamp_source", "header")),
+        cfg.label_map,
+        str(cfg.read.get("label_field", "label")),
+        {
+            "--keyframe-distance": cfg.keyframe_distance_m,
+            "--keyframe-angle": cfg.keyframe_angle_deg,
+            "--keyframe-time": cfg.keyframe_time_s,
+        },
+    )
+    checks.check_motion(collector.motion, len(kfs), ctx)
+    graph_nodes = np.asarray([len(g.classes) for g in kfs.graphs])
+    kfs.usable = checks.check_graphs(graph_nodes, collector.label_samples, ctx)
+    kfs.gt_name = _gt_description(roles)
+    return kfs, fixed_frame, cloud_topic
+
+
+class KeyframeCollector:
+    """The streaming state of one read: the keyframe filter `posed_scans` asks (`__call__`,
+    `retract`), the clouds waiting for their graphs, the graphs waiting for their embedding.
+
+    Graphs are built by `cfg.workers` processes while this one reads (`workers.GraphPool`); results
+    are taken in keyframe order, and at most `INFLIGHT_PER_WORKER * workers` clouds wait at a time.
+    """
+
+    def __init__(self, cfg: DetectConfig, stages: Stages, model, timer: Timer, progress: Progress) -> None:
+        self.cfg, self.stages, self.model, self.timer, self.progress = cfg, stages, model, timer, progress
+        self.kfs = Keyframes()
+        self.motion = checks.Motion()
+        self.label_samples: list[np.ndarray] = []
+        self.n_scans = 0
+        self.is_kf = stages.keyframer(cfg)
+        self.graph_of = stages.build_graph(cfg)
+        self.pending: list[Any] = []  # graphs not embedded yet
+        self.inflight: deque = deque()  # (record, graph job) in keyframe order
+        self.pool: workers.GraphPool | None = None
+        # One network batch per flush: larger batches embed about twice as fast as the default 64.
+        params = inspect.signature(model.embed_graphs).parameters
+        self.batch_kw = {"batch": EMBED_BATCH} if "batch" in params else {}
+
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool:
+        """Asked for every placed scan, before its points are decoded: is it a keyframe?"""
+        self.n_scans += 1
+        self.progress.advance("read")
+        t0 = time.perf_counter()
+        self.motion.observe(stamp_ns, pose)
+        kept = self.is_kf(stamp_ns, pose, index)
+        self.timer.seconds["keyframes"] += time.perf_counter() - t0
+        return kept
+
+    def retract(self) -> None:
+        """The last kept scan's cloud turned out empty: it is no keyframe after all."""
+        retract = getattr(self.is_kf, "retract", None)
+        if retract is not None:
+            retract()
+
+    def stream(self, the_log, path: Path, cloud_topic: str) -> str:
+        """Read every scan, keep the keyframes; the log's fixed frame."""
+        fixed_frame = "map"
+        self.pool = pool = workers.GraphPool(self.graph_of, self.cfg.workers)
+        max_inflight = workers.INFLIGHT_PER_WORKER * self.cfg.workers
+        try:
+            scans = _named_pose_errors(self.stages.posed_scans(the_log, self), path, cloud_topic)
+            while True:
+                with self.timer("read"):
+                    ps = next(scans, None)
+                if ps is None:
+                    break
+                if not self.kfs.stamps_ns and not self.inflight:
+                    fixed_frame = str(ps.extras.get("fixed_frame") or _role(the_log, "fixed_frame") or "map")
+                scan = ps.scan
+                self.kfs.gt_source = ps.extras.get("ground_truth", self.kfs.gt_source)
+                if scan.labels is None:
+                    raise LabelError(
+                        "the clouds carry no per-point labels",
+                        path=path,
+                        topic=scan.topic or cloud_topic,
+                        option="--label-field or --label-topic",
+                    )
+                record = (
+                    int(scan.stamp_ns),
+                    int(scan.index),
+                    np.asarray(ps.pose, dtype=np.float64),
+                    None if ps.gt_pose is None else np.asarray(ps.gt_pose, dtype=np.float64),
+                    int(scan.num_points),
+                    checks.label_sample(scan.labels),
+                )
+                self.inflight.append((record, pool.submit(scan.xyz, scan.labels)))
+                del ps, scan  # the cloud lives on only in the graph builder's queue
+                self._take(max_inflight)
+            self._take(0)
+            self._flush()
+        finally:
+            pool.shutdown()
+        return fixed_frame
+
+    def _take(self, limit: int) -> None:
+        """Keep the oldest keyframes whose graphs are built until at most `limit` wait."""
+        kfs = self.kfs
+        while len(self.inflight) > limit:
+            (stamp, scan_index, pose, gt_pose, points, sample), job = self.inflight.popleft()
+            assert self.pool is not None
+            graph, seconds = self.pool.result(job)
+            self.timer.seconds["graphs"] += seconds
+            kfs.stamps_ns.append(stamp)
+            kfs.scan_index.append(scan_index)
+            kfs.poses.append(pose)
+            kfs.gt_poses.append(gt_pose)
+            kfs.graphs.append(graph)
+            kfs.points.append(points)
+            if len(self.label_samples) < checks.MAX_SAMPLED_KEYFRAMES:
+                self.label_samples.append(sample)
+            self.pending.append(graph)
+            if len(self.pending) >= EMBED_BATCH:
+                self._flush()
+
+    def _flush(self) -> None:
+        if self.pending:
+            with self.timer("embed"):
+                E = self.model.embed_graphs(self.pending, **self.batch_kw)
+                self.kfs.embeddings.append(np.asarray(E, dtype=np.float32))
+            self.pending.clear()
+
+
+def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
+    """Pose errors name the cloud topic whose scans could not be placed, when they name no topic."""
+    try:
+        yield from scans
+    except PoseError as exc:
+        if exc.topic or (exc.path and Path(exc.path) != path):  # or about a pose / gt file: as it is
+            raise
+        if exc.option in ("--gt-file", "--gt-frame", "--gt-topic", "--pose-file", "--pose-frame"):
+            # A pose or ground-truth file's fault (named with its line): not the clouds'.
+            raise PoseError(exc.message, path=exc.path or path, option=exc.option) from None
+        raise PoseError(
+            f"its clouds cannot be placed: {exc.message}",
+            path=exc.path or path,
+            topic=cloud_topic,
+            option=exc.option or "--pose-topic or --pose-file",
+        ) from None
+
+
+def _scan_count(the_log) -> int | None:
+    try:
+        topics = the_log.topics()
+        return int(topics[the_log.roles.cloud_topic].count)
+    except Exception:  # a fake or an unindexed log: no total, the bar just counts
+        return None
+
+
+def _role_object(the_log):
+    try:
+        return the_log.roles
+    except Exception:  # a fake log, or roles that failed: the messages then stay generic
+        return None
+
+
+def _gt_description(roles) -> str | None:
+    """The ground truth the log's roles name ("/gt/odom", "the file gt.txt"), None for none."""
+    source = getattr(roles, "gt_source", None)
+    if source == "topic":
+        return getattr(roles, "gt_topic", None) or "the ground-truth topic"
+    if source == "file":
+        return f"the file {getattr(roles, 'gt_file', '')}"
+    return None
+
+
+def _role(the_log, name: str) -> str | None:
+    try:
+        return getattr(the_log.roles, name, None)
+    except Exception:
+        return None
