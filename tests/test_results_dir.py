@@ -86,6 +86,22 @@ def test_output_folder_holding_another_input_is_refused(log_path: Path, tmp_path
     assert _snapshot(out) == before
 
 
+def test_a_mount_point_or_a_folder_inside_an_input_folder_is_refused_before_any_work(tmp_path: Path) -> None:
+    from sgpr_logs.writers.results_dir import check_output
+
+    # "/" is a mount point on every machine: the swap would have to rename it (EBUSY after the run).
+    with pytest.raises(
+        OutputError, match=r"is a mount point.*\(use a folder inside it, e\.g\. -o /results\)"
+    ):
+        check_output("/", "detect", [])
+    bag = tmp_path / "bag2"  # a ROS 2 bag folder is an input: nothing may be written inside it
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    with pytest.raises(OutputError, match="lies inside the input"):
+        check_output(bag / "out", "detect", [bag])
+    assert sorted(os.listdir(bag)) == ["metadata.yaml"]
+
+
 def test_a_run_repeated_with_its_own_config_replaces_the_folder(log_path: Path, tmp_path: Path) -> None:
     out = tmp_path / "o"
     run_detection(log_path, output_dir=out, stages=fake_stages(), threshold=0.8)

@@ -192,8 +192,17 @@ def check_output(
                 path=shown,
                 option=f"{fix}, or move {src.name} out of the folder first",
             )
+        if src.is_dir() and src in final.parents:  # a ROS 2 bag folder: writing inside changes it
+            raise OutputError(f"the output folder lies inside the input {p}", path=shown, option=fix)
     if final.exists() and not final.is_dir():
         raise OutputError("exists and is not a folder; results are a folder", path=shown, option=fix)
+    if os.path.ismount(final):  # the swap renames the folder, which a mount point cannot be
+        raise OutputError(
+            "is a mount point; results are swapped in by renaming their folder, which a mount point "
+            "cannot be",
+            path=shown,
+            option=f"a folder inside it, e.g. -o {shown / 'results'}",
+        )
     for parent in final.parents:
         if parent.exists():
             if not parent.is_dir():
