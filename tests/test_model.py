@@ -296,3 +296,23 @@ def test_detection_order_is_the_mean_of_both_orders(reference: tuple[SGPRModel, 
     forward = model.score_matrix(e, e, order="forward")
     np.testing.assert_allclose(model.score_matrix(e, e), (forward + forward.T) / 2, atol=1e-6)
     assert abs(forward[0, 1] - forward[1, 0]) > 0.01  # the orders really differ on this pair
+
+
+class _Payload:
+    def __reduce__(self):
+        return (Path.touch, (Path("/nonexistent-dir/sgpr-logs-payload-ran"),))
+
+
+def test_a_pickle_as_weights_is_refused_in_one_error_without_torch_warnings(tmp_path: Path) -> None:
+    import pickle
+    import warnings
+
+    from sgpr_logs.model.weights import load_weights
+
+    evil = tmp_path / "evil.pt"
+    evil.write_bytes(pickle.dumps(_Payload(), protocol=4))
+    with warnings.catch_warnings(record=True) as escaped:
+        warnings.simplefilter("always")
+        with pytest.raises(ModelError, match="not a loadable weights file"):
+            load_weights(evil)
+    assert [str(w.message) for w in escaped] == []  # the one-line error says it all

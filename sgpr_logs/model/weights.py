@@ -14,6 +14,8 @@ network takes raw sensor-frame centroids, so it loads with coordinates "raw".
 
 from __future__ import annotations
 
+import logging
+import warnings
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
@@ -24,6 +26,8 @@ import torch
 from sgpr_logs.errors import ModelError
 from sgpr_logs.model.features import COORDINATE_MODES
 from sgpr_logs.model.network import NetworkConfig, SGPRNet
+
+log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "sgpr-logs-model"
 CHECKPOINT_VERSION = 1
@@ -66,10 +70,16 @@ def load_weights(path: str | Path | None = None) -> LoadedWeights:
     if not path.is_file():
         raise ModelError("weights file not found", path=path, option="--weights")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        # torch warns before some refusals (a foreign pickle's protocol): the one-line error below
+        # says what matters, so its warnings are logged only when the file does load.
+        with warnings.catch_warnings(record=True) as said:
+            warnings.simplefilter("always")
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged or foreign file
         message = f"not a loadable weights file ({type(exc).__name__})"
         raise ModelError(message, path=path, option="--weights") from exc
+    for w in said:
+        log.warning("%s: %s", path, w.message)
     if not isinstance(obj, dict):
         raise ModelError("weights file holds no state dict", path=path, option="--weights")
     if obj.get("format") == CHECKPOINT_FORMAT:
