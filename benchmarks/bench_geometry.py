@@ -41,13 +41,15 @@ Shortlists = list[tuple[int, list[int]]]
 
 def shortlists(ks: KeyframeSet, cfg: DetectConfig, k: int, n_queries: int) -> Shortlists:
     """Each query's `k` best-scoring eligible earlier keyframes, for up to `n_queries` spread queries."""
-    model = SGPRModel.load(cfg.weights)
+    model = SGPRModel.load(cfg.model.weights)
     E = model.embed_graphs(ks.graphs)
     S = model.score_matrix(E, E)
     steps = np.linalg.norm(np.diff(ks.positions[:, :2], axis=0), axis=1)
     travelled = np.r_[0.0, np.cumsum(steps)]
     idx = np.arange(len(ks))
-    mask = eligible_mask(idx, idx, ks.stamps_ns, travelled, cfg.time_window_s, cfg.distance_window_m)
+    mask = eligible_mask(
+        idx, idx, ks.stamps_ns, travelled, cfg.retrieval.time_window_s, cfg.retrieval.distance_window_m
+    )
     queries = np.flatnonzero(mask.sum(axis=1) >= k)
     pick = queries[np.unique(np.linspace(0, len(queries) - 1, min(n_queries, len(queries))).astype(int))]
     out = []
@@ -65,7 +67,7 @@ def per_pair(ks: KeyframeSet, lists: Shortlists, cfg: DetectConfig) -> list[list
         rs = []
         opts = geometry_options(cfg)
         for m in ms:
-            r = estimate_relative_pose(ks.graphs[q], ks.graphs[m], seed=(cfg.seed, q, m), **opts)
+            r = estimate_relative_pose(ks.graphs[q], ks.graphs[m], seed=(cfg.verification.seed, q, m), **opts)
             if np.isfinite(r.T_query_match).all():
                 Rotation.from_matrix(r.T_query_match[:3, :3]).as_quat()
             rs.append(r)
@@ -80,7 +82,7 @@ def batched(
 
     def one(item: tuple[int, list[int]]) -> list[RelativePose]:
         q, ms = item
-        seeds = [(cfg.seed, q, m) for m in ms]
+        seeds = [(cfg.verification.seed, q, m) for m in ms]
         rs = estimate_relative_poses(ks.graphs[q], [ks.graphs[m] for m in ms], seeds, **geometry_options(cfg))
         T = np.stack([r.T_query_match for r in rs])
         posed = np.isfinite(T).all(axis=(1, 2))
@@ -133,14 +135,14 @@ def main() -> None:
 
     cfg = DetectConfig()
     ks = load(args)
-    lists = shortlists(ks, cfg, cfg.verify_top_k, args.queries)
+    lists = shortlists(ks, cfg, cfg.retrieval.verify_top_k, args.queries)
     if not lists:
-        raise SystemExit(f"no query has {cfg.verify_top_k} eligible matches in {ks.name}")
+        raise SystemExit(f"no query has {cfg.retrieval.verify_top_k} eligible matches in {ks.name}")
     nodes = np.array([len(g.classes) for g in ks.graphs])
     n_pairs = sum(len(ms) for _, ms in lists)
     print(
         f"{ks.name}: {len(ks)} keyframes, nodes per graph median {np.median(nodes):.0f} "
-        f"(min {nodes.min()}, max {nodes.max()}); {len(lists)} queries x {cfg.verify_top_k} matches"
+        f"(min {nodes.min()}, max {nodes.max()}); {len(lists)} queries x {cfg.retrieval.verify_top_k} matches"
     )
     w_old, c_old, old = best_time(lambda: per_pair(ks, lists, cfg), args.repeats)
     w_new, c_new, new = best_time(lambda: batched(ks, lists, cfg), args.repeats)

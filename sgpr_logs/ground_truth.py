@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from sgpr_logs.config import ReadOptions
 from sgpr_logs.errors import PoseError, SgprError
 from sgpr_logs.transforms import interpolate_poses, quats_to_matrices
 
@@ -119,16 +120,16 @@ def run_log(results_dir: Path, log: str | Path | None) -> Path:
 
 
 def frame_extrinsics(
-    log_path: Path, read: dict[str, Any], frame: str, stamps_ns: np.ndarray, gt_file: Path, fmt: str
+    log_path: Path, read: ReadOptions, frame: str, stamps_ns: np.ndarray, gt_file: Path, fmt: str
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """(N, 4, 4) T_frame_lidar at the stamps from the log's TF (the code detect uses), and the
     description of the chain."""
-    from sgpr_logs.reader import ReadOptions, open_log
+    from sgpr_logs.reader import open_log
     from sgpr_logs.sync import TfTree, _PoseSource
 
-    keep = {k: v for k, v in read.items() if k not in ("gt_file", "gt_frame", "gt_topic", "pose_file")}
+    keep = read.replace(gt_file=None, gt_frame=None, gt_topic=None, pose_file=None)
     frame = frame.lstrip("/")
-    with open_log(log_path, ReadOptions(**keep)) as the_log:
+    with open_log(log_path, keep) as the_log:
         tf = TfTree.from_samples(the_log.pose_samples(the_log.roles.tf_topics))
         cloud = the_log.cloud_frame() or ""
         tol_ns = round(the_log.options.pose_tolerance_s * 1e9)
@@ -156,7 +157,7 @@ def file_ground_truth(
     *,
     frame: str | None,
     results_dir: Path,
-    read: dict[str, Any],
+    read: ReadOptions,
     log: str | Path | None = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """LiDAR ground truth at the keyframes from a file (of `frame`, else of the cloud frame)."""

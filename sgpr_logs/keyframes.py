@@ -17,32 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sgpr_logs.errors import ConfigError
+from sgpr_logs.config import KeyframeConfig
 from sgpr_logs.records import PosedScan
 from sgpr_logs.transforms import cos_angle_between
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class KeyframeConfig:
-    """Keyframe spacing; the defaults give one keyframe per metre of travel."""
-
-    distance_m: float | None = 1.0
-    angle_deg: float | None = None
-    time_s: float | None = None
-
-    def __post_init__(self) -> None:
-        for name, option in (
-            ("distance_m", "--keyframe-distance"),
-            ("angle_deg", "--keyframe-angle"),
-            ("time_s", "--keyframe-time"),
-        ):
-            value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value > 0):
-                raise ConfigError(
-                    f"keyframe {name} must be a positive number or off, got {value}", option=option
-                )
 
 
 @dataclass(frozen=True)

@@ -23,23 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from sgpr_logs.config.constants import NODE_CLASS_NAMES, NUM_NODE_CLASSES
 from sgpr_logs.errors import ConfigError, LabelError
 
-NODE_CLASS_NAMES: tuple[str, ...] = (
-    "car",
-    "truck",
-    "other-vehicle",
-    "sidewalk",
-    "other-ground",
-    "building",
-    "fence",
-    "vegetation",
-    "trunk",
-    "terrain",
-    "pole",
-    "traffic-sign",
-)
-NUM_NODE_CLASSES = len(NODE_CLASS_NAMES)
 TABLE_SIZE = 1 << 16
 CLASS_MASK = 0xFFFF
 INSTANCE_SHIFT = 16

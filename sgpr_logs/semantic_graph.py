@@ -30,79 +30,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sgpr_logs.errors import ConfigError, LabelError
-from sgpr_logs.label_maps import NODE_CLASS_NAMES, NUM_NODE_CLASSES, LabelMap
+from sgpr_logs.config import GraphConfig
+from sgpr_logs.config.constants import NUM_NODE_CLASSES
+from sgpr_logs.errors import LabelError
+from sgpr_logs.label_maps import LabelMap
 
-# The authors' parameters, per node class (car, truck, other-vehicle, sidewalk, other-ground,
-# building, fence, vegetation, trunk, terrain, pole, traffic-sign).
-AUTHORS_TOLERANCE_M: tuple[float, ...] = (0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 0.5, 2.0, 0.2, 2.0, 0.2, 0.2)
-AUTHORS_MIN_POINTS: tuple[int, ...] = (100, 100, 100, 300, 300, 300, 100, 200, 50, 300, 100, 50)
 _CELL = 1.0 / math.sqrt(3.0)  # cell edge in tolerance units: a cell's diagonal is exactly 1
 _GROUND_SAMPLE = 4096  # ground points used for the plane (seeded subsample)
 _KEY_BOUND = 2.0**62  # packed int64 keys stay below this; larger extents take slower exact paths
-
-
-@dataclass(frozen=True)
-class GraphConfig:
-    """How a labelled scan becomes nodes; defaults are the SG-PR authors' values.
-
-    `max_points` is PCL's maximum cluster size, which the authors set to 50000 (larger clusters
-    are dropped, not split); None keeps every cluster. When a scan gives more than `max_nodes`
-    nodes, the clusters with most points are kept (ties: nearer to the sensor, then class), a
-    deterministic replacement for the authors' random subsampling.
-    """
-
-    tolerance_m: tuple[float, ...] = AUTHORS_TOLERANCE_M
-    min_points: tuple[int, ...] = AUTHORS_MIN_POINTS
-    max_points: int | None = 50000
-    instance_classes: tuple[int, ...] = (0, 1, 2)  # split by instance id when labels carry ids
-    min_instance_points: int = 21  # the authors keep instances of more than 20 points
-    max_nodes: int = 100
-    # Ground plane under the sensor, from ground-labelled points within this horizontal radius.
-    ground_radius_m: float = 20.0
-    ground_min_points: int = 100
-    ground_inlier_m: float = 0.2
-    ground_max_tilt_deg: float = 30.0
-    seed: int = 0  # RANSAC sampling of the ground plane
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "tolerance_m", tuple(float(t) for t in self.tolerance_m))
-        object.__setattr__(self, "min_points", tuple(int(m) for m in self.min_points))
-        object.__setattr__(self, "instance_classes", tuple(int(c) for c in self.instance_classes))
-        if len(self.tolerance_m) != NUM_NODE_CLASSES or not all(t > 0 for t in self.tolerance_m):
-            raise ConfigError(f"tolerance_m needs {NUM_NODE_CLASSES} positive values (one per node class)")
-        if len(self.min_points) != NUM_NODE_CLASSES or not all(m >= 1 for m in self.min_points):
-            raise ConfigError(f"min_points needs {NUM_NODE_CLASSES} values >= 1 (one per node class)")
-        if self.max_points is not None and self.max_points < 1:
-            raise ConfigError("max_points must be >= 1 or None")
-        if not all(0 <= c < NUM_NODE_CLASSES for c in self.instance_classes):
-            raise ConfigError(f"instance_classes must lie in 0..{NUM_NODE_CLASSES - 1}")
-        if self.max_nodes < 1 or self.min_instance_points < 1:
-            raise ConfigError("max_nodes and min_instance_points must be >= 1")
-        if not (self.ground_radius_m > 0 and self.ground_inlier_m > 0 and 0 < self.ground_max_tilt_deg < 90):
-            raise ConfigError(
-                "ground_radius_m and ground_inlier_m must be > 0, ground_max_tilt_deg in (0, 90)"
-            )
-
-    @staticmethod
-    def with_class(
-        name: str, *, tolerance_m: float | None = None, min_points: int | None = None
-    ) -> GraphConfig:
-        """The default config with one class's tolerance or minimum size changed."""
-        return GraphConfig().replace_class(name, tolerance_m=tolerance_m, min_points=min_points)
-
-    def replace_class(
-        self, name: str, *, tolerance_m: float | None = None, min_points: int | None = None
-    ) -> GraphConfig:
-        if name not in NODE_CLASS_NAMES:
-            raise ConfigError(f"unknown node class {name!r}; expected one of {', '.join(NODE_CLASS_NAMES)}")
-        k = NODE_CLASS_NAMES.index(name)
-        tol, mins = list(self.tolerance_m), list(self.min_points)
-        if tolerance_m is not None:
-            tol[k] = tolerance_m
-        if min_points is not None:
-            mins[k] = min_points
-        return replace(self, tolerance_m=tuple(tol), min_points=tuple(mins))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -8,9 +8,9 @@ from typing import Annotated, Any, ClassVar, Optional
 import typer
 
 from sgpr_logs.cli.app import app
-from sgpr_logs.config import help_default
-from sgpr_logs.reader.options import (
+from sgpr_logs.cli.config_options import (
     CloudTopic,
+    ConfigFile,
     GtFile,
     GtFrame,
     GtTopic,
@@ -19,8 +19,11 @@ from sgpr_logs.reader.options import (
     PoseFile,
     PoseFrame,
     PoseTopic,
+    SetValues,
     StampSource,
+    command_overrides,
 )
+from sgpr_logs.config import help_text
 
 _DETECT = "Detection"
 
@@ -113,6 +116,7 @@ def _summary_table(summary: dict, evaluation: dict | None):
 
 @app.command()
 def detect(
+    ctx: typer.Context,
     log: Annotated[Path, typer.Argument(help="The log: .mcap, ROS 1 .bag, or a ROS 2 bag folder.")],
     output: Annotated[
         Optional[str],  # noqa: UP045 (typer reads the annotation at runtime; str so "" stays "")
@@ -123,209 +127,97 @@ def detect(
             help="Results folder, replaced whole (default: <log stem>.sgpr/ beside the log).",
         ),
     ] = None,
-    config: Annotated[
-        Optional[Path],  # noqa: UP045
-        typer.Option("--config", help="YAML or TOML file of detect options (config.yaml of a run works)."),
-    ] = None,
+    config: ConfigFile = None,
+    set_values: SetValues = None,
     threshold: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option(
-            "--threshold",
-            help=f"Score a candidate needs (default {help_default('threshold')}).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--threshold", help=help_text("retrieval.threshold"), rich_help_panel=_DETECT),
     ] = None,
     top_k: Annotated[
         Optional[int],  # noqa: UP045
-        typer.Option(
-            "--top-k",
-            help=f"Matches kept per query (default {help_default('top_k')}).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--top-k", help=help_text("retrieval.top_k"), rich_help_panel=_DETECT),
     ] = None,
     all_queries: Annotated[
-        bool,
-        typer.Option(
-            "--all-queries",
-            help="Also write each query's best match below the threshold.",
-            rich_help_panel=_DETECT,
-        ),
+        bool, typer.Option("--all-queries", help=help_text("retrieval.all_queries"), rich_help_panel=_DETECT)
     ] = False,
     time_window: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option(
-            "--time-window",
-            help=f"Seconds a match must lie in the past (default {help_default('time_window_s')}).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--time-window", help=help_text("retrieval.time_window_s"), rich_help_panel=_DETECT),
     ] = None,
     distance_window: Annotated[
         Optional[float],  # noqa: UP045
         typer.Option(
-            "--distance-window",
-            help=f"Metres of travel a match must lie behind (default {help_default('distance_window_m')}).",
-            rich_help_panel=_DETECT,
+            "--distance-window", help=help_text("retrieval.distance_window_m"), rich_help_panel=_DETECT
         ),
     ] = None,
     keyframe_distance: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option(
-            "--keyframe-distance",
-            help=f"Metres of travel between keyframes (default {help_default('keyframe_distance_m')}).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--keyframe-distance", help=help_text("keyframes.distance_m"), rich_help_panel=_DETECT),
     ] = None,
     keyframe_angle: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option(
-            "--keyframe-angle",
-            help=f"Degrees of turn that also make a keyframe (default {help_default('keyframe_angle_deg')}).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--keyframe-angle", help=help_text("keyframes.angle_deg"), rich_help_panel=_DETECT),
     ] = None,
     keyframe_time: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option(
-            "--keyframe-time",
-            help=f"Seconds that also make a keyframe (default {help_default('keyframe_time_s')}).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--keyframe-time", help=help_text("keyframes.time_s"), rich_help_panel=_DETECT),
     ] = None,
     nms_radius: Annotated[
         Optional[float],  # noqa: UP045
-        typer.Option(
-            "--nms-radius",
-            help="Metres of travel within which weaker duplicate loops are suppressed "
-            f"(default {help_default('nms_radius_m')}; 0 off).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--nms-radius", help=help_text("retrieval.nms_radius_m"), rich_help_panel=_DETECT),
     ] = None,
     label_map: Annotated[
         Optional[str],  # noqa: UP045
-        typer.Option(
-            "--label-map",
-            help="Taxonomy of the labels: semantickitti (default), "
-            "semantickitti-train, nuscenes-lidarseg, waymo-segmentation or a YAML file.",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--label-map", help=help_text("graph.label_map"), rich_help_panel=_DETECT),
     ] = None,
     weights: Annotated[
         Optional[Path],  # noqa: UP045
-        typer.Option(
-            "--weights",
-            help="Model weights: ours or the authors' .pth (default: shipped).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--weights", help=help_text("model.weights"), rich_help_panel=_DETECT),
     ] = None,
     score_order: Annotated[
         Optional[str],  # noqa: UP045
-        typer.Option(
-            "--score-order",
-            help="forward, reverse, mean, min or max (default: the model's).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--score-order", help=help_text("model.score_order"), rich_help_panel=_DETECT),
     ] = None,
     geometry_check: Annotated[
         Optional[bool],  # noqa: UP045
         typer.Option(
             "--geometry-check/--no-geometry-check",
-            help="Verify candidates by node layout.",
+            help=help_text("verification.enabled"),
             rich_help_panel=_DETECT,
         ),
     ] = None,
     verify_top_k: Annotated[
         Optional[int],  # noqa: UP045
-        typer.Option(
-            "--verify-top-k",
-            help="SG-PR matches per query checked geometrically and re-ranked "
-            f"(default {help_default('verify_top_k')}; 0: only top-k).",
-            rich_help_panel=_DETECT,
-        ),
+        typer.Option("--verify-top-k", help=help_text("retrieval.verify_top_k"), rich_help_panel=_DETECT),
     ] = None,
     workers: Annotated[
         Optional[int],  # noqa: UP045
-        typer.Option(
-            "--workers",
-            help=f"Processes for graphs and the geometric check (default {help_default('workers')}; 1: one).",
-            min=1,
-        ),
+        typer.Option("--workers", help=help_text("workers"), min=1),
     ] = None,
-    with_input: Annotated[
-        bool,
-        typer.Option("--with-input", help="Also write a copy of the input MCAP with the result channels."),
-    ] = False,
+    with_input: Annotated[bool, typer.Option("--with-input", help=help_text("outputs.with_input"))] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summary.")] = False,
     json_summary: Annotated[
         bool, typer.Option("--json", help="Print the summary as one JSON object on stdout.")
     ] = False,
     cloud_topic: CloudTopic = None,
     label_topic: LabelTopic = None,
-    label_field: LabelField = "label",
+    label_field: LabelField = None,
     pose_topic: PoseTopic = None,
     gt_topic: GtTopic = None,
     pose_file: PoseFile = None,
     gt_file: GtFile = None,
     gt_frame: GtFrame = None,
     pose_frame: PoseFrame = None,
-    stamp_source: StampSource = "header",
+    stamp_source: StampSource = None,
 ) -> None:
     """Find loop closures in a log: candidates, keyframes, loops.mcap, posegraph.g2o, evaluation.
 
-    Progress and the summary table go to stderr; --json prints the summary on stdout."""
+    Options set the config tree's fields (--set reaches every field). Progress and the summary
+    table go to stderr; --json prints the summary on stdout."""
     from sgpr_logs.cli.output import print_json, status_console
     from sgpr_logs.pipeline import NoProgress, run_detection
-    from sgpr_logs.reader.options import read_options
 
-    read_options(
-        cloud_topic,
-        label_topic,
-        label_field,
-        pose_topic,
-        gt_topic,
-        pose_file,
-        gt_file,
-        stamp_source,
-        gt_frame=gt_frame,
-        pose_frame=pose_frame,
-    )
-    read = {
-        "cloud_topic": cloud_topic,
-        "label_topic": label_topic,
-        "pose_topic": pose_topic,
-        "gt_topic": gt_topic,
-        "pose_file": None if pose_file is None else str(pose_file),
-        "gt_file": None if gt_file is None else str(gt_file),
-        "gt_frame": gt_frame,
-        "pose_frame": pose_frame,
-    }
-    read = {k: v for k, v in read.items() if v is not None}
-    if label_field != "label":
-        read["label_field"] = label_field
-    if stamp_source != "header":
-        read["stamp_source"] = stamp_source
-    options = {
-        "threshold": threshold,
-        "top_k": top_k,
-        "time_window_s": time_window,
-        "distance_window_m": distance_window,
-        "keyframe_distance_m": keyframe_distance,
-        "keyframe_angle_deg": keyframe_angle,
-        "keyframe_time_s": keyframe_time,
-        "nms_radius_m": nms_radius,
-        "label_map": label_map,
-        "weights": None if weights is None else str(weights.expanduser().resolve()),
-        "score_order": score_order,
-        "geometry_check": geometry_check,
-        "verify_top_k": verify_top_k,
-        "workers": workers,
-    }
-    overrides: dict[str, Any] = {k: v for k, v in options.items() if v is not None}
-    if all_queries:
-        overrides["all_queries"] = True
-    if with_input:
-        overrides["with_input"] = True
-    if read:
-        overrides["read"] = read
+    overrides = command_overrides(ctx, set_values)
     if quiet:
         result = run_detection(log, config, output, progress=NoProgress(), **overrides)
     else:
@@ -378,7 +270,7 @@ def evaluate(
         cfg = load_config(results_dir / "config.yaml")
         from sgpr_logs.model import SGPRModel
 
-        model = SGPRModel.load(cfg.weights)
+        model = SGPRModel.load(cfg.model.weights)
     summary = evaluate_results(results_dir, gt_file, model=model, gt_frame=gt_frame, log=log)
     table = Table(title=f"evaluation of {results_dir}", title_justify="left")
     for col in ("protocol", "F1-max", "precision", "recall", "threshold", "R@100%P", "AP", "positives"):

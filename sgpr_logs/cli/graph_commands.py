@@ -8,8 +8,9 @@ from typing import Annotated, Optional
 import typer
 
 from sgpr_logs.cli.app import app
-from sgpr_logs.reader.options import (
+from sgpr_logs.cli.config_options import (
     CloudTopic,
+    ConfigFile,
     GtFile,
     GtFrame,
     GtTopic,
@@ -18,14 +19,18 @@ from sgpr_logs.reader.options import (
     PoseFile,
     PoseFrame,
     PoseTopic,
+    SetValues,
     StampSource,
+    command_config,
 )
+from sgpr_logs.config import help_text
 
 _GRAPHS = "Graphs"
 
 
 @app.command("graphs")
 def graphs(
+    ctx: typer.Context,
     log: Annotated[Path, typer.Argument(help="MCAP file, ROS 1 .bag or ROS 2 bag folder.")],
     output: Annotated[
         Optional[str],  # noqa: UP045 (typer reads the annotation at runtime; str so "" stays "")
@@ -40,7 +45,7 @@ def graphs(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-distance",
-            help="Metres of travel between keyframes (default 1).",
+            help=help_text("keyframes.distance_m"),
             rich_help_panel=_GRAPHS,
         ),
     ] = None,
@@ -48,7 +53,7 @@ def graphs(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-angle",
-            help="Degrees of turn that also make a keyframe (default off).",
+            help=help_text("keyframes.angle_deg"),
             rich_help_panel=_GRAPHS,
         ),
     ] = None,
@@ -56,7 +61,7 @@ def graphs(
         Optional[float],  # noqa: UP045
         typer.Option(
             "--keyframe-time",
-            help="Seconds that also make a keyframe (default off).",
+            help=help_text("keyframes.time_s"),
             rich_help_panel=_GRAPHS,
         ),
     ] = None,
@@ -64,8 +69,7 @@ def graphs(
         Optional[str],  # noqa: UP045
         typer.Option(
             "--label-map",
-            help="Taxonomy of the labels: semantickitti (default), semantickitti-train, "
-            "nuscenes-lidarseg, waymo-segmentation or a YAML file.",
+            help=help_text("graph.label_map"),
             rich_help_panel=_GRAPHS,
         ),
     ] = None,
@@ -77,51 +81,43 @@ def graphs(
             rich_help_panel=_GRAPHS,
         ),
     ] = "authors",
+    config: ConfigFile = None,
+    set_values: SetValues = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No summary line.")] = False,
     cloud_topic: CloudTopic = None,
     label_topic: LabelTopic = None,
-    label_field: LabelField = "label",
+    label_field: LabelField = None,
     pose_topic: PoseTopic = None,
     gt_topic: GtTopic = None,
     pose_file: PoseFile = None,
     gt_file: GtFile = None,
     gt_frame: GtFrame = None,
     pose_frame: PoseFrame = None,
-    stamp_source: StampSource = "header",
+    stamp_source: StampSource = None,
 ) -> None:
-    """Write one graph JSON per keyframe (named <keyframe>_<stamp_ns>.json) and index.csv."""
+    """Write one graph JSON per keyframe (named <keyframe>_<stamp_ns>.json) and index.csv.
+
+    The read, keyframes and graph sections of a --config file (a detect config) apply here too."""
     from sgpr_logs.graph_io import GRAPH_FORMATS, write_keyframe_graphs
-    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+    from sgpr_logs.keyframes import Keyframer
     from sgpr_logs.label_maps import LabelMap
     from sgpr_logs.reader import open_log
-    from sgpr_logs.reader.options import read_options
-    from sgpr_logs.semantic_graph import GraphConfig, build_graph
+    from sgpr_logs.semantic_graph import build_graph
     from sgpr_logs.sync import posed_scans
     from sgpr_logs.writers.results_dir import check_output
 
     if graph_format not in GRAPH_FORMATS:
         raise typer.BadParameter(f"must be one of {', '.join(GRAPH_FORMATS)}", param_hint="--format")
-    opts = read_options(
-        cloud_topic,
-        label_topic,
-        label_field,
-        pose_topic,
-        gt_topic,
-        pose_file,
-        gt_file,
-        stamp_source,
-        gt_frame=gt_frame,
-        pose_frame=pose_frame,
-    )
-    spacing = {"distance_m": keyframe_distance, "angle_deg": keyframe_angle, "time_s": keyframe_time}
-    keyframer = Keyframer(KeyframeConfig(**{k: v for k, v in spacing.items() if v is not None}))
-    labels = LabelMap.resolve(label_map)
-    config = GraphConfig()
+    cfg = command_config(ctx, config, set_values)
+    keyframer = Keyframer(cfg.keyframes)
+    labels = LabelMap.resolve(cfg.graph.label_map)
+    label_map = cfg.graph.label_map
     folder = output if output is not None else log.parent / f"{log.stem}.sgpr" / "graphs"
-    inputs = [pose_file, gt_file, label_map if label_map and Path(label_map).is_file() else None]
+    inputs = [cfg.read.pose_file, cfg.read.gt_file, config]
+    inputs.append(label_map if label_map and Path(label_map).is_file() else None)
     check_output(folder, "graphs", [log, *inputs], "-o/--output")  # before opening the log
 
-    opened = open_log(log, opts)
+    opened = open_log(log, cfg.read)
     placed = 0
 
     def keep(stamp_ns: int, pose, index: int) -> bool:
@@ -136,7 +132,7 @@ def graphs(
         posed_scans(opened, keep),
         folder,
         lambda ps: True,  # keyframes already
-        lambda xyz, lab: build_graph(xyz, lab, config, labels),
+        lambda xyz, lab: build_graph(xyz, lab, cfg.graph, labels),
         fmt=graph_format,  # type: ignore[arg-type]
         source=log,
         inputs=inputs,

@@ -66,17 +66,19 @@ def train(
     from sgpr_logs.model.keyframe_sets import load_or_build
     from sgpr_logs.model.training import TrainConfig, Trainer
 
-    config = TrainConfig(
-        epochs=epochs,
-        seed=seed,
-        coordinates=coordinates,
-        pair_order=pair_order,
-        anchors_per_batch=anchors,
-        anchors_per_epoch=anchors_per_epoch,
-        learning_rate=learning_rate,
-        near_negative_m=near_negative,
-        time_budget_s=time_budget * 60.0,
-        init_weights=None if init_weights is None else str(init_weights),
+    config = TrainConfig.build(
+        {
+            "epochs": epochs,
+            "seed": seed,
+            "coordinates": coordinates,
+            "pair_order": pair_order,
+            "anchors_per_batch": anchors,
+            "anchors_per_epoch": anchors_per_epoch,
+            "learning_rate": learning_rate,
+            "near_negative_m": near_negative,
+            "time_budget_s": time_budget * 60.0,
+            "init_weights": None if init_weights is None else str(init_weights),
+        }
     )
     console = Console(stderr=True)
     columns = (

@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
+from sgpr_logs.config.constants import COORDINATE_MODES
+from sgpr_logs.config.constants import CoordinateMode as Coordinates
 from sgpr_logs.errors import ModelError
 from sgpr_logs.model.network import MAX_NODES, NUM_CLASSES
-
-Coordinates = Literal["raw", "gravity"]
-COORDINATE_MODES: tuple[str, ...] = ("raw", "gravity")
 
 log = logging.getLogger(__name__)
 

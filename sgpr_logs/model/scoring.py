@@ -13,16 +13,12 @@ so memory is bounded by b1 * b2 * T floats and N x M full network passes are nev
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 import torch
 
+from sgpr_logs.config.constants import PAIR_ORDERS, PairOrder
 from sgpr_logs.errors import ModelError
 from sgpr_logs.model.network import SGPRNet
-
-PairOrder = Literal["forward", "reverse", "mean", "min", "max"]
-PAIR_ORDERS: tuple[str, ...] = ("forward", "reverse", "mean", "min", "max")
 
 
 def _as_tensor(e: np.ndarray | torch.Tensor) -> torch.Tensor:

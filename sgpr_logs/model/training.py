@@ -15,7 +15,6 @@ Deterministic: epoch e draws from seed (seed, e), so a resumed run continues exa
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -28,73 +27,19 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from sgpr_logs.config.constants import CoordinateMode
+from sgpr_logs.config.training import TrainConfig
 from sgpr_logs.errors import ConfigError, ModelError
-from sgpr_logs.model.features import COORDINATE_MODES, batch_arrays
+from sgpr_logs.model.features import batch_arrays
 from sgpr_logs.model.keyframe_sets import KeyframeSet
 from sgpr_logs.model.network import NetworkConfig, SGPRNet
-from sgpr_logs.model.scoring import PAIR_ORDERS, pair_logits, score_matrix
+from sgpr_logs.model.scoring import pair_logits, score_matrix
 from sgpr_logs.model.validation import evaluate_scores
 from sgpr_logs.model.weights import checkpoint_dict, load_weights, save_checkpoint
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[str, int, int, dict[str, float]], None]
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything that decides a training run; stored inside every checkpoint."""
-
-    epochs: int = 40
-    anchors_per_batch: int = 32
-    anchors_per_epoch: int = 0  # a random subset of this many anchors per epoch (0: every keyframe)
-    learning_rate: float = 1e-3
-    weight_decay: float = 5e-4
-    positive_m: float = 3.0
-    negative_m: float = 20.0
-    time_gap_s: float = 30.0
-    coordinates: str = "gravity"
-    pair_order: str = "mean"
-    seed: int = 0
-    hard_negatives: int = 10  # candidates kept per anchor at each mining pass
-    revisit_positive: float = 0.7  # prefer a positive from another time when there is one
-    same_scan_positive: float = 0.15
-    negative_weight: float = 2.0
-    # > 0: each anchor also gets a keyframe 1.5 x positive_m .. near_negative_m away (another
-    # visit when there is one), and the ranking term puts every pair beyond 1.5 x positive_m
-    # below the row's positives: the top-1 match must be the nearest place, not the next one.
-    near_negative_m: float = 0.0
-    ranking_weight: float = 1.0
-    mirror: bool = True
-    rotate: bool = True
-    jitter_m: float = 0.05
-    scale_min: float = 0.8
-    scale_max: float = 1.25
-    shift_m: float = 0.3
-    node_drop_max: float = 0.2
-    occlusion_probability: float = 0.3
-    occlusion_deg_min: float = 30.0
-    occlusion_deg_max: float = 90.0
-    time_budget_s: float = 0.0  # stop before an epoch would end past it (0: no limit)
-    init_weights: str | None = None  # start from these weights instead of a random init
-
-    def __post_init__(self) -> None:
-        if self.coordinates not in COORDINATE_MODES:
-            raise ConfigError(f"unknown coordinates {self.coordinates!r}", option="--coordinates")
-        if self.pair_order not in PAIR_ORDERS:
-            raise ConfigError(f"unknown pair order {self.pair_order!r}", option="--pair-order")
-        if self.epochs < 1 or self.anchors_per_batch < 2:
-            raise ConfigError("epochs must be >= 1 and anchors per batch >= 2", option="--epochs")
-        if not 0 < self.scale_min <= self.scale_max:
-            raise ConfigError("scale range must be positive and ordered")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
 
 
 @dataclass
@@ -115,8 +60,8 @@ class _Arrays:
     stamps_ns: np.ndarray
 
 
-def _prepare(ks: KeyframeSet, coordinates: str) -> _Arrays:
-    xyz, onehot = batch_arrays(ks.graphs, coordinates)  # type: ignore[arg-type]
+def _prepare(ks: KeyframeSet, coordinates: CoordinateMode) -> _Arrays:
+    xyz, onehot = batch_arrays(ks.graphs, coordinates)
     classes = np.where(onehot.any(axis=2), onehot.argmax(axis=2), -1)
     return _Arrays(torch.from_numpy(xyz), torch.from_numpy(classes), ks.planar_distances(), ks.stamps_ns)
 
@@ -208,7 +153,7 @@ def evaluate(
     metrics: list[dict[str, float]] = []
     for a, ks in zip(arrays, sets, strict=True):
         e = embed_all(net, a)
-        s = score_matrix(net, e, e, order=config.pair_order)  # type: ignore[arg-type]
+        s = score_matrix(net, e, e, order=config.pair_order)
         metrics.append(evaluate_scores(s, ks, config.time_gap_s, config.positive_m, config.negative_m))
     keys = ("per_query_f1_max", "pair_f1_max", "top1_recall")
     return {f"val_{k}": float(np.nanmean([m[k] for m in metrics])) for k in keys}
@@ -298,7 +243,7 @@ class Trainer:
         out = []
         for a in self.train_arrays:
             e = embed_all(self.net, a)
-            s = score_matrix(self.net, e, e, order=self.config.pair_order)  # type: ignore[arg-type]
+            s = score_matrix(self.net, e, e, order=self.config.pair_order)
             s[a.distances < self.config.negative_m] = -np.inf
             k = min(h, len(s))
             top = np.argsort(-s, axis=1, kind="stable")[:, :k]

@@ -51,13 +51,13 @@ def collect_keyframes(
         cloud_topic,
         pose_source,
         pose_option,
-        str(cfg.read.get("stamp_source", "header")),
-        cfg.label_map,
-        str(cfg.read.get("label_field", "label")),
+        cfg.read.stamp_source,
+        cfg.graph.label_map,
+        cfg.read.label_field,
         {
-            "--keyframe-distance": cfg.keyframe_distance_m,
-            "--keyframe-angle": cfg.keyframe_angle_deg,
-            "--keyframe-time": cfg.keyframe_time_s,
+            "--keyframe-distance": cfg.keyframes.distance_m,
+            "--keyframe-angle": cfg.keyframes.angle_deg,
+            "--keyframe-time": cfg.keyframes.time_s,
         },
     )
     checks.check_motion(collector.motion, len(kfs), ctx)

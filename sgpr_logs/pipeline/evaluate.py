@@ -23,11 +23,11 @@ def pair_accumulator(gt: np.ndarray | None, stamps: np.ndarray, cfg: DetectConfi
     if gt is None:
         return None
     window = Window(
-        cfg.time_window_s,
-        cfg.distance_window_m,
-        cfg.revisit_radius_m,
-        cfg.negative_radius_m,
-        cfg.pair_time_gap_s,
+        cfg.retrieval.time_window_s,
+        cfg.retrieval.distance_window_m,
+        cfg.evaluation.revisit_radius_m,
+        cfg.evaluation.negative_radius_m,
+        cfg.evaluation.pair_time_gap_s,
     )
     return PairAccumulator(gt[:, :3, 3], stamps, window)
 
@@ -55,8 +55,8 @@ def evaluate_matches(
         pairs.window,
         pairs=pairs,
         candidates=candidates,
-        threshold=cfg.threshold,
-        cover_m=max(cfg.nms_radius_m, 1.0),
+        threshold=cfg.retrieval.threshold,
+        cover_m=max(cfg.retrieval.nms_radius_m, 1.0),
         verified=verified,
     )
 
@@ -104,8 +104,8 @@ def evaluate_results(
         check_output(d, "detect", [gt_file], "RESULTS_DIR")  # before the work, and again at the end
     cfg = load_config(d / "config.yaml")
     keyframes = pd.read_csv(d / "keyframes.csv")
-    if gt_file is not None and gt_frame is None and str(gt_file) == str(cfg.read.get("gt_file")):
-        gt_frame = cfg.read.get("gt_frame")  # the run's own file: in the frame the run said
+    if gt_file is not None and gt_frame is None and str(gt_file) == str(cfg.read.gt_file):
+        gt_frame = cfg.read.gt_frame  # the run's own file: in the frame the run said
     if gt_frame and gt_file is None:
         raise ConfigError("--gt-frame names the frame of a --gt-file, and there is none", option="--gt-file")
     if gt_file is not None:
@@ -140,6 +140,6 @@ def evaluate_results(
 
         with stage_results(d, "detect", [gt_file], "RESULTS_DIR") as staged:
             staged.keep_from_final(lambda f: not f.startswith("evaluation/"))
-            report.write(staged.path / "evaluation", cfg.threshold)
+            report.write(staged.path / "evaluation", cfg.retrieval.threshold)
             staged.commit({"evaluated": {"gt_file": None if gt_file is None else str(gt_file)}})
     return report.summary

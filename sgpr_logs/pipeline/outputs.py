@@ -163,14 +163,14 @@ def write_outputs(
             T = relative_pose(poses[q], poses[m])
         loops.append((int(q), int(m), T))
     files.append(write_g2o(out_dir / "posegraph.g2o", poses, loops))
-    if cfg.write_mcap or input_mcap is not None:
+    if cfg.outputs.write_mcap or input_mcap is not None:
         from sgpr_logs.writers.mcap_channels import write_loops_mcap
 
         metadata = {
             "config": config_text,
             "versions": json.dumps(versions(), sort_keys=True),
             "input": printable(path),
-            "model": str(getattr(model, "source", "") or cfg.weights or "default"),
+            "model": str(getattr(model, "source", "") or cfg.model.weights or "default"),
             "frame_id": fixed_frame,
         }
         common: dict[str, Any] = dict(
@@ -182,7 +182,7 @@ def write_outputs(
             metadata=metadata,
             summary=evaluation,
         )
-        if cfg.write_mcap:
+        if cfg.outputs.write_mcap:
             files.append(write_loops_mcap(out_dir / "loops.mcap", **common))
         if input_mcap is not None:
             files.append(

@@ -15,8 +15,8 @@ COL_BLOCK = 2048  # database columns per scored block: memory per block stays fi
 
 def shortlist_size(cfg: DetectConfig) -> int:
     """Matches kept per query: `verify_top_k` when the geometric check re-ranks them, else `top_k`."""
-    verify = cfg.geometry_check and cfg.verify_top_k > 0
-    return max(cfg.top_k, cfg.verify_top_k) if verify else cfg.top_k
+    verify = cfg.verification.enabled and cfg.retrieval.verify_top_k > 0
+    return max(cfg.retrieval.top_k, cfg.retrieval.verify_top_k) if verify else cfg.retrieval.top_k
 
 
 def score_blocks(
@@ -48,23 +48,29 @@ def search(
     k: int | None = None,
     usable: np.ndarray | None = None,
 ) -> Matches:
-    """Top-k (default `cfg.top_k`) per query over all blocks; feeds the pair-protocol accumulator
+    """Top-k (default `cfg.retrieval.top_k`) per query over all blocks; feeds the pair-protocol accumulator
     on the way. Keyframes not `usable` (graphs without nodes) are neither queries nor matches."""
     progress = progress or NoProgress()
-    k = cfg.top_k if k is None else k
-    gap = cfg.time_window_s if pairs is None else min(cfg.time_window_s, cfg.pair_time_gap_s)
+    k = cfg.retrieval.top_k if k is None else k
+    gap = (
+        cfg.retrieval.time_window_s
+        if pairs is None
+        else min(cfg.retrieval.time_window_s, cfg.evaluation.pair_time_gap_s)
+    )
     parts: list[Matches] = []
     row_parts: list[Matches] = []
     current = -1
     progress.start("score", len(E))
-    for rows, cols, S in score_blocks(model, E, stamps, gap, cfg.block_size, cfg.score_order):
+    for rows, cols, S in score_blocks(model, E, stamps, gap, cfg.retrieval.block_size, cfg.model.score_order):
         if rows[0] != current and row_parts:
             parts.append(merge_top_k(row_parts, k))
             row_parts = []
         if rows[0] != current:
             progress.advance("score", len(rows))
             current = int(rows[0])
-        mask = eligible_mask(rows, cols, stamps, travelled, cfg.time_window_s, cfg.distance_window_m)
+        mask = eligible_mask(
+            rows, cols, stamps, travelled, cfg.retrieval.time_window_s, cfg.retrieval.distance_window_m
+        )
         if usable is not None:
             mask &= usable[rows][:, None] & usable[cols][None, :]
         row_parts.append(top_k_block(rows, cols, S, mask, k))

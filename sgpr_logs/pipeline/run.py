@@ -63,7 +63,7 @@ def run_detection(
     if not path.exists():
         raise SgprError("log not found", path=path)
     out_dir = Path(output_dir) if output_dir is not None else default_output_dir(path)
-    input_mcap = input_mcap_path(path) if cfg.with_input else None
+    input_mcap = input_mcap_path(path) if cfg.outputs.with_input else None
     run = Run(path, cfg, out_dir, input_mcap, progress or NoProgress(), stages or Stages())
     if not write:
         return run_stages(run)
@@ -207,7 +207,7 @@ class Run:
             )
         if self.report is not None:
             with self.timer("evaluate"):
-                self.files += self.report.write(self.stage_dir / "evaluation", self.cfg.threshold)
+                self.files += self.report.write(self.stage_dir / "evaluation", self.cfg.retrieval.threshold)
 
     def result(self) -> DetectionResult:
         """The summary (written as run.json with the versions) and the result."""
@@ -242,8 +242,9 @@ def detect(
 ) -> pd.DataFrame:
     """Loop-closure candidates of a log as a DataFrame (columns as loop_candidates.csv).
 
-    `config` is a DetectConfig, a YAML / TOML path or a mapping; keyword overrides set DetectConfig
-    fields (`threshold=0.8`) or reader options (`gt_file="gt.txt"`). Outputs are written to
+    `config` is a DetectConfig, a YAML / TOML / JSON path or a nested mapping; keyword overrides
+    follow `sgpr_logs.config.files`' rule: a unique leaf name (`threshold=0.8`, `gt_file="gt.txt"`),
+    a section mapping (`verification={"seed": 1}`) or a top-level field. Outputs are written to
     `output_dir` (default `<log stem>.sgpr/` beside the log) unless `write=False`. The run's summary
     (keyframes, timings, F1-max) is in `df.attrs["summary"]`.
     """

@@ -3,7 +3,6 @@ progress protocol and the per-stage timer."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from collections.abc import Callable, Iterator
@@ -14,7 +13,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from sgpr_logs.config import DetectConfig
+from sgpr_logs.config import DetectConfig, ReadOptions
 
 EMBED_BATCH = 256
 STAGES = ("model", "read", "keyframes", "graphs", "embed", "score", "geometry", "write", "evaluate")
@@ -42,10 +41,10 @@ class NoProgress:
 # -- the stages of other modules, replaceable for tests -----------------------------------------
 
 
-def _real_open_log(path: Path, read: dict[str, Any]):
-    from sgpr_logs.reader import ReadOptions, open_log
+def _real_open_log(path: Path, read: ReadOptions):
+    from sgpr_logs.reader import open_log
 
-    return open_log(path, ReadOptions(**read))
+    return open_log(path, read)
 
 
 def _real_posed_scans(log_, keep: Callable[[int, np.ndarray, int], bool] | None = None) -> Iterator[Any]:
@@ -57,16 +56,9 @@ def _real_posed_scans(log_, keep: Callable[[int, np.ndarray, int], bool] | None 
 def _real_keyframer(cfg: DetectConfig) -> Callable[[int, np.ndarray, int], bool]:
     """A predicate over (stamp_ns, pose, scan index): True for the scans that become keyframes,
     asked before a cloud is decoded, so the others never are."""
-    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+    from sgpr_logs.keyframes import Keyframer
 
-    names = {f.name for f in dataclasses.fields(KeyframeConfig)}
-    wanted = {
-        "distance_m": cfg.keyframe_distance_m,
-        "angle_deg": cfg.keyframe_angle_deg,
-        "time_s": cfg.keyframe_time_s,
-    }
-    kwargs = {k: v for k, v in wanted.items() if v is not None and k in names}
-    return _KeyframeFilter(Keyframer(KeyframeConfig(**kwargs)))
+    return _KeyframeFilter(Keyframer(cfg.keyframes))
 
 
 class _KeyframeFilter:
@@ -84,10 +76,9 @@ class _KeyframeFilter:
 
 def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
     from sgpr_logs.label_maps import LabelMap
-    from sgpr_logs.semantic_graph import GraphConfig
 
     # A partial of a module-level function, so that worker processes can be handed it.
-    return functools.partial(_build_graph_with, GraphConfig(), LabelMap.resolve(cfg.label_map))
+    return functools.partial(_build_graph_with, cfg.graph, LabelMap.resolve(cfg.graph.label_map))
 
 
 def _build_graph_with(gcfg, label_map, xyz: np.ndarray, labels: np.ndarray):
@@ -99,14 +90,14 @@ def _build_graph_with(gcfg, label_map, xyz: np.ndarray, labels: np.ndarray):
 def _real_load_model(cfg: DetectConfig):
     from sgpr_logs.model import SGPRModel
 
-    return SGPRModel.load(cfg.weights)
+    return SGPRModel.load(cfg.model.weights)
 
 
 @dataclass
 class Stages:
     """The other modules' entry points the pipeline calls (tests pass small fakes)."""
 
-    open_log: Callable[[Path, dict[str, Any]], Any] = _real_open_log
+    open_log: Callable[[Path, ReadOptions], Any] = _real_open_log
     posed_scans: Callable[..., Iterator[Any]] = _real_posed_scans  # (log, keep) -> kept posed scans
     keyframer: Callable[[DetectConfig], Callable[[int, np.ndarray, int], bool]] = _real_keyframer
     build_graph: Callable[[DetectConfig], Callable[[np.ndarray, np.ndarray], Any]] = _real_build_graph

@@ -45,9 +45,9 @@ def verify(
     candidates above the threshold are checked."""
     n = len(travelled)
     verified_best = None
-    if cfg.geometry_check and cfg.verify_top_k > 0:
+    if cfg.verification.enabled and cfg.retrieval.verify_top_k > 0:
         geo = check_rows(matches, graphs, cfg, progress, every_row=True)
-        idx, rank = rerank_by_geometry(matches, geo[0], geo[2], cfg.top_k)
+        idx, rank = rerank_by_geometry(matches, geo[0], geo[2], cfg.retrieval.top_k)
         ranked = matches.take(idx, rank)
         ok_r, pose_r, inliers_r, residual_r = (a[idx] for a in geo)
         best_v, _ = ranked.best_per_query(n)
@@ -55,13 +55,13 @@ def verify(
         top = ranked.rank == 0
         conf[ranked.query[top]] = verified_confidence(ranked.score[top], ok_r[top], inliers_r[top])
         verified_best = (best_v, conf)
-        sel = candidate_rows(ranked, cfg.threshold, cfg.all_queries)
+        sel = candidate_rows(ranked, cfg.retrieval.threshold, cfg.retrieval.all_queries)
         rows = ranked.take(sel)
         ok, pose, inliers, residual = ok_r[sel], pose_r[sel], inliers_r[sel], residual_r[sel]
     else:
-        rows = select_candidates(matches, cfg.threshold, cfg.all_queries)
+        rows = select_candidates(matches, cfg.retrieval.threshold, cfg.retrieval.all_queries)
         ok, pose, inliers, residual = check_rows(rows, graphs, cfg, progress)
-    table = decide(rows, cfg.threshold, travelled, cfg.nms_radius_m, ok)
+    table = decide(rows, cfg.retrieval.threshold, travelled, cfg.retrieval.nms_radius_m, ok)
     return Verified(table, pose, inliers, residual, verified_best)
 
 
@@ -73,8 +73,8 @@ def check_rows(rows: Matches, graphs: list, cfg: DetectConfig, progress: Progres
     pose = np.full((n, 7), np.nan)
     inliers = np.full(n, -1, dtype=np.int64)
     residual = np.full(n, np.nan)
-    todo = np.arange(n) if every_row else np.flatnonzero(rows.score >= cfg.threshold)
-    if not cfg.geometry_check:
+    todo = np.arange(n) if every_row else np.flatnonzero(rows.score >= cfg.retrieval.threshold)
+    if not cfg.verification.enabled:
         return None, pose, inliers, residual
     progress.start("geometry", len(todo))
     todo = todo[np.argsort(rows.query[todo], kind="stable")]
@@ -97,19 +97,19 @@ def check_rows(rows: Matches, graphs: list, cfg: DetectConfig, progress: Progres
 def geometry_options(cfg: DetectConfig) -> dict[str, Any]:
     """The geometric check's keyword options from a config (`geometry_check.estimate_relative_pose(s)`)."""
     return {
-        "mode": cfg.geometry_mode,
-        "inlier_m": cfg.geometry_inlier_m,
-        "iterations": cfg.geometry_iterations,
-        "min_inliers": cfg.geometry_min_inliers,
-        "min_inlier_ratio": cfg.geometry_min_inlier_ratio,
-        "max_offset_m": cfg.geometry_max_offset_m,
+        "mode": cfg.verification.mode,
+        "inlier_m": cfg.verification.inlier_m,
+        "iterations": cfg.verification.iterations,
+        "min_inliers": cfg.verification.min_inliers,
+        "min_inlier_ratio": cfg.verification.min_inlier_ratio,
+        "max_offset_m": cfg.verification.max_offset_m,
     }
 
 
 def _verify_one(q: int, ms: list[int], graphs: list, cfg: DetectConfig) -> list:
     from sgpr_logs.geometry_check import estimate_relative_poses
 
-    seeds = [(cfg.seed, q, m) for m in ms]
+    seeds = [(cfg.verification.seed, q, m) for m in ms]
     return estimate_relative_poses(graphs[q], [graphs[m] for m in ms], seeds, **geometry_options(cfg))
 
 

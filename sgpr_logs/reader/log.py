@@ -10,11 +10,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sgpr_logs.config import ReadOptions
+from sgpr_logs.config.constants import DEFAULT_LABEL_FIELD
 from sgpr_logs.errors import LabelError, MessageDecodeError, SgprError, TopicError
 from sgpr_logs.reader.cloud_notes import CloudNotes
 from sgpr_logs.reader.containers import Container, RawMessage, TopicInfo, open_container
 from sgpr_logs.reader.pointcloud2 import (
-    DEFAULT_LABEL_FIELD,
     decode_label_cloud,
     decode_pointcloud2,
     header_stamp_ns,
@@ -26,7 +27,6 @@ from sgpr_logs.records import PoseSample, Scan
 
 log = logging.getLogger(__name__)
 
-STAMP_SOURCES = ("header", "log")
 LABEL_WINDOW = 8  # clouds (or label clouds) held while waiting for their partner
 
 
@@ -43,34 +43,11 @@ class CloudMessage:
     num_points: int  # width x height, before non-finite rows are dropped
 
 
-@dataclass(frozen=True)
-class ReadOptions:
-    """How to read a log; every field has a CLI flag of the same name (sgpr_logs.reader.options)."""
-
-    cloud_topic: str | None = None
-    label_topic: str | None = None
-    label_field: str = DEFAULT_LABEL_FIELD
-    pose_topic: str | None = None
-    gt_topic: str | None = None
-    pose_file: str | Path | None = None
-    pose_frame: str | None = None  # the TF frame of pose_file's poses (default: the cloud frame)
-    gt_file: str | Path | None = None
-    gt_frame: str | None = None  # the TF frame of gt_file's poses (default: the cloud frame)
-    stamp_source: str = "header"  # "header": message header stamps; "log": the log's receive times
-    pose_tolerance_s: float = 0.1  # a scan this far outside the pose range takes the end pose
-    verify_crc: bool = False  # check MCAP chunk CRCs (finds flipped bits; costs about one more read)
-
-
 class Log:
     """An open log. Iterate `scans()` (streamed, one cloud decoded at a time) or hand it to
     `sgpr_logs.sync.posed_scans`."""
 
     def __init__(self, container: Container, options: ReadOptions, strict: bool = True) -> None:
-        if options.stamp_source not in STAMP_SOURCES:
-            raise SgprError(
-                f"stamp source {options.stamp_source!r} is not one of {', '.join(STAMP_SOURCES)}",
-                option="--stamp-source",
-            )
         self.container = container
         self.options = options
         self.path = container.path

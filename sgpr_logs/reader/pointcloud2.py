@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sgpr_logs.config.constants import DEFAULT_LABEL_FIELD
 from sgpr_logs.errors import LabelError, MessageDecodeError
 
 # sensor_msgs/PointField datatype constants.
@@ -28,7 +29,6 @@ DATATYPE_NAMES: dict[int, str] = {
     7: "float32",
     8: "float64",
 }
-DEFAULT_LABEL_FIELD = "label"
 BLOCK = 4096  # points per block: 128 KB of 32-byte points, within L2
 # A point farther than this (metres) from the cloud's origin is not a LiDAR return: the
 # longest-range sensors reach about 1 km, so 10 km leaves an order of magnitude for clouds in a

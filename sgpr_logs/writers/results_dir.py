@@ -425,14 +425,14 @@ def detect_inputs(log_path: Path, cfg: Any, config: Any = None) -> list[str | Pa
     """Every file a detect run reads: the log, its config file, weights, label map, pose files."""
     files: list[str | Path | None] = [
         log_path,
-        cfg.weights,
-        cfg.read.get("gt_file"),
-        cfg.read.get("pose_file"),
+        cfg.model.weights,
+        cfg.read.gt_file,
+        cfg.read.pose_file,
     ]
     if isinstance(config, (str, Path)) and not _own_config(Path(config)):
         files.append(config)
-    if cfg.label_map and Path(cfg.label_map).is_file():
-        files.append(cfg.label_map)
+    if cfg.graph.label_map and Path(cfg.graph.label_map).is_file():
+        files.append(cfg.graph.label_map)
     return files
 
 
