@@ -67,6 +67,12 @@ class Section(BaseModel):
         return self.model_dump(mode="json")
 
 
+# Pydantic calls a model's own __init__ also for the sections nested in a mapping it validates;
+# marked as a base __init__ it is called only when a section is constructed directly, so that a
+# nested error reaches the root's converter whole (its full dotted key, and the file's name).
+setattr(Section.__init__, "__pydantic_base_init__", True)  # noqa: B010
+
+
 def section_type(info: FieldInfo) -> type[Section] | None:
     """The Section class of a field that holds a section, else None."""
     ann = info.annotation
