@@ -10,7 +10,9 @@ import pytest
 import typer
 
 import sgpr_logs
-from sgpr_logs.config import CLI_FLAGS, DetectConfig, help_default, option_hint
+from sgpr_logs.cli.config_options import param_name
+from sgpr_logs.config import DetectConfig, flag_table, help_default, help_text, option_hint, resolve_config
+from sgpr_logs.config.base import field_at, leaves
 from sgpr_logs.errors import ConfigError
 
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9]*(?:-[a-z0-9]+)*")
@@ -54,29 +56,42 @@ def test_every_flag_named_in_the_source_is_an_option() -> None:
     assert not unknown, "flags that no command has:\n" + "\n".join(unknown)
 
 
-def test_config_fields_name_the_detect_flag_that_sets_them() -> None:
-    detect = _flags(_commands()["detect"])
-    assert set(CLI_FLAGS) <= {f.name for f in DetectConfig.__dataclass_fields__.values()}
-    assert not set(CLI_FLAGS.values()) - detect
-    for name in DetectConfig.__dataclass_fields__:
-        for flag in FLAG.findall(option_hint(name)):
-            assert flag in detect, (name, flag)
+# detect's parameters that set no value of the config tree.
+NOT_CONFIG = {"log", "output", "config", "set_values", "quiet", "json_summary"}
+
+
+def test_detect_options_and_tree_flags_agree_both_ways() -> None:
+    detect = _commands()["detect"]
+    table = flag_table()
+    by_param = {p.name: p for p in detect.params}  # type: ignore[attr-defined]
+    setting = set(by_param) - NOT_CONFIG
+    # Every detect option that sets a config value is the flag of a tree field ...
+    assert setting == {param_name(flag) for flag in table.values()}
+    # ... and every tree field with a flag is an option of detect, under that flag.
+    for dotted, flag in table.items():
+        assert flag in by_param[param_name(flag)].opts, (dotted, flag)
+        assert field_at(DetectConfig, dotted) is not None
+    assert len(table) >= 25
+    for dotted, _ in leaves(DetectConfig):
+        for flag in FLAG.findall(option_hint(DetectConfig, dotted) or ""):
+            assert flag in _flags(detect), (dotted, flag)
 
 
 @pytest.mark.parametrize(
     ("change", "hint"),
     [
         ({"time_window_s": -1.0}, "(use --time-window)"),
-        ({"keyframe_distance_m": -1.0}, "(use --keyframe-distance)"),
+        ({"distance_m": -1.0}, "(use --keyframe-distance)"),
         ({"nms_radius_m": -1.0}, "(use --nms-radius)"),
         ({"top_k": 0}, "(use --top-k)"),
-        ({"geometry_min_inliers": 1}, "(use geometry_min_inliers in a --config file)"),
-        ({"block_size": 0}, "(use block_size in a --config file)"),
+        ({"min_inliers": 1}, "(use verification.min_inliers in a --config file)"),
+        ({"block_size": 0}, "(use retrieval.block_size in a --config file)"),
+        ({"graph": {"max_nodes": 0}}, "(use graph.max_nodes in a --config file)"),
     ],
 )
 def test_bad_values_suggest_an_option_that_exists(change: dict, hint: str) -> None:
     with pytest.raises(ConfigError) as err:
-        DetectConfig(**change)
+        resolve_config(None, change)
     assert err.value.one_line().endswith(hint)
 
 
@@ -84,24 +99,99 @@ def test_a_bad_value_from_a_config_file_names_its_key(tmp_path: Path) -> None:
     from sgpr_logs.config import load_config
 
     cfg = tmp_path / "c.yaml"
-    cfg.write_text("time_window_s: -1\n")
+    cfg.write_text("retrieval:\n  time_window_s: -1\n")
     with pytest.raises(ConfigError) as err:
         load_config(cfg)
-    assert "(use time_window_s in the config file or --time-window)" in err.value.one_line()
+    assert "(use retrieval.time_window_s in the config file or --time-window)" in err.value.one_line()
 
 
-def test_help_defaults_are_the_config_defaults() -> None:
-    """A detect option's "(default X" is DetectConfig's default of the field it sets."""
-    by_flag = {flag: name for name, flag in CLI_FLAGS.items()}
+def test_help_texts_and_defaults_come_from_the_tree() -> None:
+    """A detect option's help is its tree field's description, its "(default X" the field's default."""
+    table = flag_table()
+    by_flag = {flag: dotted for dotted, flag in table.items()}
     checked = 0
     for p in _commands()["detect"].params:
         flag = next((o for o in p.opts if o.startswith("--")), None)
+        if flag not in by_flag:
+            continue
+        assert p.help == help_text(by_flag[flag]), (flag, p.help)
         said = re.search(r"\(default ([^;:)]+)[;)]", p.help or "")
-        if flag in by_flag and said:
+        if said:
             assert said.group(1) == help_default(by_flag[flag]), (flag, p.help)
             checked += 1
     assert checked >= 10
-    assert help_default("top_k") == str(DetectConfig().top_k) == "3"
+    assert help_default("retrieval.top_k") == str(DetectConfig().retrieval.top_k) == "3"
+
+
+def _main_error(capsys, *args: str) -> str:
+    from sgpr_logs.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err
+    return err
+
+
+def test_set_reaches_every_leaf_and_names_a_bad_key_or_value(tmp_path: Path, capsys) -> None:
+    town = Path(__file__).resolve().parents[1] / "sample_logs" / "town.mcap"
+    out = str(tmp_path / "out")
+    err = _main_error(capsys, "detect", str(town), "-q", "-o", out, "--set", "verification.min_inliers=1")
+    assert err.startswith("error: verification.min_inliers: must be at least 2, got 1")
+    err = _main_error(capsys, "detect", str(town), "-q", "-o", out, "--set", "graph.max_nodez=3")
+    assert "unknown key 'graph.max_nodez'" in err and "max_nodes" in err
+    err = _main_error(capsys, "detect", str(town), "-q", "-o", out, "--set", "graph.max_nodes")
+    assert "--set needs KEY=VALUE" in err
+    err = _main_error(capsys, "detect", str(town), "-q", "-o", out, "--set", "graph.tolerance_m=[1, 2")
+    assert "--set graph.tolerance_m: cannot read value" in err
+    err = _main_error(capsys, "detect", str(town), "-q", "-o", out, "--stamp-source", "radio")
+    assert "read.stamp_source: must be one of 'header' or 'log', got 'radio'" in err
+    assert err.endswith("(use --stamp-source)")
+    assert not (tmp_path / "out").exists()
+
+
+def test_set_and_flags_build_the_overrides(tmp_path: Path) -> None:
+    """The command's overrides, seen through a fake run_detection (no log is read)."""
+    import sgpr_logs.pipeline as pipeline
+    from sgpr_logs.cli import main
+
+    seen: dict = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(log, config, output, progress=None, **overrides):
+        seen.update(overrides)
+        raise Stop
+
+    real = pipeline.run_detection
+    pipeline.run_detection = fake
+    try:
+        with pytest.raises(Stop):
+            main(
+                ["detect", "x.mcap", "-q", "--threshold", "0.6", "--no-geometry-check", "--weights", "w.pt"]
+                + [
+                    "--set",
+                    "graph.tolerance_m={car: 0.7}",
+                    "--set",
+                    "verification.seed=3",
+                    "--cloud-topic",
+                    "/p",
+                ]
+            )
+    finally:
+        pipeline.run_detection = real
+    assert seen.pop("model.weights") == str(Path("w.pt").resolve())
+    assert seen == {
+        "read.cloud_topic": "/p",
+        "retrieval.threshold": 0.6,
+        "verification.enabled": False,
+        "graph.tolerance_m": {"car": 0.7},
+        "verification.seed": 3,
+    }
+    cfg = resolve_config(None, seen)
+    assert cfg.graph.tolerance_m[0] == 0.7 and cfg.verification.seed == 3 and not cfg.verification.enabled
 
 
 @pytest.mark.parametrize("option", ["--gt-file", "--pose-file"])

@@ -135,7 +135,13 @@ def test_per_class_values_as_a_mapping_over_the_defaults() -> None:
 def test_override_rule_leaf_section_path_and_ambiguity() -> None:
     cfg = resolve_config(
         None,
-        {"threshold": 0.6, "cloud_topic": "/p", "verification": {"seed": 4}, "graph.max_nodes": 80, "workers": 1},
+        {
+            "threshold": 0.6,
+            "cloud_topic": "/p",
+            "verification": {"seed": 4},
+            "graph.max_nodes": 80,
+            "workers": 1,
+        },
     )
     assert cfg.retrieval.threshold == 0.6 and cfg.read.cloud_topic == "/p" and cfg.verification.seed == 4
     assert cfg.graph.max_nodes == 80 and cfg.workers == 1 and cfg.graph.seed == 0
@@ -192,6 +198,6 @@ def test_training_config_same_style_and_old_checkpoints() -> None:
     assert _error(TrainConfig, scale_min=2.0, scale_max=1.0).startswith("scale_max: must be at least")
     stored = {**TrainConfig(seed=3).to_dict(), "retired_option": 1}  # a key an older version wrote
     assert TrainConfig.from_dict(stored) == TrainConfig(seed=3)
-    assert set(TrainConfig.model_fields["pair_order"].description.split(": ")[1].rstrip(".").split(", ")) == set(
-        PAIR_ORDERS
-    )
+    assert set(
+        TrainConfig.model_fields["pair_order"].description.split(": ")[1].rstrip(".").split(", ")
+    ) == set(PAIR_ORDERS)

@@ -93,8 +93,8 @@ def test_gt_frame_is_a_config_key(tmp_path: Path) -> None:
 
     cfg = tmp_path / "c.yaml"
     cfg.write_text("read:\n  gt_file: gt.txt\n  gt_frame: base_link\n")
-    assert load_config(cfg).read == {"gt_file": "gt.txt", "gt_frame": "base_link"}
-    assert ReadOptions(**load_config(cfg).read).gt_frame == "base_link"
+    assert load_config(cfg).read == ReadOptions(gt_file="gt.txt", gt_frame="base_link")
+    assert load_config(cfg).read.gt_frame == "base_link"
 
 
 def test_a_frame_not_in_the_tf_is_a_one_line_error(sim_log: Path, tmp_path: Path) -> None:

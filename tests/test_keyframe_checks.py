@@ -119,7 +119,7 @@ def test_fewer_than_two_keyframes_is_an_error_not_an_empty_results_folder(tmp_pa
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: ") and "1 keyframe" in err[-1]
     # Closer keyframes make it a run.
-    assert len(run_detection(short, write=False, keyframe_distance_m=0.2).keyframes) >= 2
+    assert len(run_detection(short, write=False, distance_m=0.2).keyframes) >= 2
 
 
 def test_labels_that_map_to_no_class_are_an_error(tmp_path):

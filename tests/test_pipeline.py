@@ -329,14 +329,14 @@ def test_interrupted_run_leaves_no_complete_looking_file(
 
 def test_config_file_and_effective_config(log_path: Path, tmp_path: Path) -> None:
     cfg_file = tmp_path / "detect.toml"
-    cfg_file.write_text("threshold = 0.95\ntop_k = 2\n")
+    cfg_file.write_text("[retrieval]\nthreshold = 0.95\ntop_k = 2\n")
     res = run_detection(log_path, config=cfg_file, output_dir=tmp_path / "o", stages=fake_stages())
     assert (res.candidates["score"] >= 0.95).all()
     from sgpr_logs.config import load_config
 
     eff = load_config(tmp_path / "o" / "config.yaml")
-    assert eff.threshold == 0.95 and eff.top_k == 2
-    assert eff == DetectConfig(threshold=0.95, top_k=2)
+    assert eff.retrieval.threshold == 0.95 and eff.retrieval.top_k == 2
+    assert eff == DetectConfig(retrieval={"threshold": 0.95, "top_k": 2})
 
 
 def test_evaluate_results_folder_reproduces_the_summary(

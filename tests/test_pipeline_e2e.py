@@ -69,7 +69,7 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
 
     before = sim_log.read_bytes()
     cfg = sim_log.parent / "detect.yaml"
-    cfg.write_text("threshold: 0.9\nnms_radius_m: 4.0\nread:\n  cloud_topic: /lidar/points\n")
+    cfg.write_text("retrieval:\n  threshold: 0.9\n  nms_radius_m: 4.0\nread:\n  cloud_topic: /lidar/points\n")
     args = ["detect", str(sim_log), "--all-queries", "--time-window", "10", "--distance-window", "20"]
     args += ["--with-input", "--config", str(cfg), "--threshold", "0.4"]
     args += ["--verify-top-k", "12", "--workers", "1", "--json"]
@@ -101,9 +101,13 @@ def test_cli_detect_on_a_simulated_log_writes_every_output(sim_log: Path) -> Non
     from sgpr_logs.config import load_config
 
     eff = load_config(out / "config.yaml")
-    assert (eff.threshold, eff.nms_radius_m, eff.time_window_s) == (0.4, 4.0, 10.0)
-    assert eff.read["cloud_topic"] == "/lidar/points" and eff.all_queries
-    assert (eff.verify_top_k, eff.workers) == (12, 1)
+    assert (eff.retrieval.threshold, eff.retrieval.nms_radius_m, eff.retrieval.time_window_s) == (
+        0.4,
+        4.0,
+        10.0,
+    )
+    assert eff.read.cloud_topic == "/lidar/points" and eff.retrieval.all_queries
+    assert (eff.retrieval.verify_top_k, eff.workers) == (12, 1)
     cand = read_candidates(out / "loop_candidates.csv")
     kf = np.genfromtxt(out / "keyframes.csv", delimiter=",", names=True)
     best = cand[cand["rank"] == 0]
