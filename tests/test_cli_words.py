@@ -158,26 +158,22 @@ def test_set_and_flags_build_the_overrides(tmp_path: Path) -> None:
 
     seen: dict = {}
 
-    class Stop(Exception):
+    class StopError(Exception):
         pass
 
     def fake(log, config, output, progress=None, **overrides):
         seen.update(overrides)
-        raise Stop
+        raise StopError
 
     real = pipeline.run_detection
     pipeline.run_detection = fake
     try:
-        with pytest.raises(Stop):
+        with pytest.raises(StopError):
             main(
-                ["detect", "x.mcap", "-q", "--threshold", "0.6", "--no-geometry-check", "--weights", "w.pt"]
-                + [
-                    "--set",
-                    "graph.tolerance_m={car: 0.7}",
-                    "--set",
-                    "verification.seed=3",
-                    "--cloud-topic",
-                    "/p",
+                [
+                    *("detect", "x.mcap", "-q", "--threshold", "0.6", "--no-geometry-check"),
+                    *("--weights", "w.pt", "--set", "graph.tolerance_m={car: 0.7}"),
+                    *("--set", "verification.seed=3", "--cloud-topic", "/p"),
                 ]
             )
     finally:

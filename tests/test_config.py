@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from sgpr_logs.config import (
     DetectConfig,
@@ -30,7 +31,8 @@ def _error(fn, *args, **kwargs) -> str:
 def test_yaml_toml_and_json_give_the_same_config(tmp_path) -> None:
     y = tmp_path / "c.yaml"
     y.write_text(
-        "retrieval:\n  threshold: 0.7\n  top_k: 3\nverification:\n  enabled: false\nread:\n  cloud_topic: /points\n"
+        "retrieval:\n  threshold: 0.7\n  top_k: 3\nverification:\n  enabled: false\n"
+        "read:\n  cloud_topic: /points\n"
     )
     t = tmp_path / "c.toml"
     t.write_text(
@@ -188,7 +190,7 @@ def test_replace_and_direct_construction_validate() -> None:
     assert "bogus" in _error(DetectConfig().replace, bogus=1)
     assert _error(KeyframeConfig, distance_m=-1.0).startswith("keyframes.distance_m: must be positive")
     assert "graph.max_nodes" in _error(GraphConfig, max_nodes=0)
-    with pytest.raises(Exception):  # frozen
+    with pytest.raises(ValidationError, match="frozen"):
         DetectConfig().workers = 3  # type: ignore[misc]
 
 

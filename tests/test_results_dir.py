@@ -107,13 +107,14 @@ def test_a_run_repeated_with_its_own_config_replaces_the_folder(log_path: Path, 
     run_detection(log_path, output_dir=out, stages=fake_stages(), threshold=0.8)
     run_detection(log_path, output_dir=out, config=out / "config.yaml", stages=fake_stages(), top_k=2)
     again = load_config(out / "config.yaml")
-    assert (again.threshold, again.top_k) == (0.8, 2) and read_manifest(out)["kind"] == "detect"
+    assert (again.retrieval.threshold, again.retrieval.top_k) == (0.8, 2)
+    assert read_manifest(out)["kind"] == "detect"
     foreign = tmp_path / "mine" / "config.yaml"  # a config.yaml that is not a run's own stays sacred
     foreign.parent.mkdir()
-    foreign.write_text("threshold: 0.7\n")
+    foreign.write_text("retrieval:\n  threshold: 0.7\n")
     with pytest.raises(OutputError, match="holds the input"):
         run_detection(log_path, output_dir=foreign.parent, config=foreign, stages=_no_work_stages())
-    assert foreign.read_text() == "threshold: 0.7\n"
+    assert foreign.read_text() == "retrieval:\n  threshold: 0.7\n"
 
 
 def test_empty_output_is_an_error_and_the_working_folder_is_untouched(
@@ -273,7 +274,7 @@ def test_interrupted_swap_without_the_atomic_exchange_keeps_the_previous_results
     run_detection(log_path, output_dir=out, stages=fake_stages(), threshold=0.95)  # the fallback swap
     from sgpr_logs.config import load_config
 
-    assert load_config(out / "config.yaml").threshold == 0.95
+    assert load_config(out / "config.yaml").retrieval.threshold == 0.95
     assert _siblings(out) == []
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +30,7 @@ def test_augment_keeps_padding_zero_and_drops_nodes() -> None:
     classes = torch.randint(0, 12, (16, 100))
     classes[:, 60:] = -1
     xyz[:, 60:] = 0
-    cfg = dataclasses.replace(TINY, node_drop_max=0.5, occlusion_probability=1.0)
+    cfg = TINY.replace(node_drop_max=0.5, occlusion_probability=1.0)
     out, onehot = augment(xyz, classes, cfg, gen)
     kept = onehot.sum(-1) > 0
     assert (onehot.sum(-1) <= 1).all()
@@ -39,8 +38,7 @@ def test_augment_keeps_padding_zero_and_drops_nodes() -> None:
     assert (kept.sum(1) < 60).all() and (kept.sum(1) >= 1).all()
     assert (kept[:, :-1].int() >= kept[:, 1:].int()).all()  # kept nodes packed first
     # geometry: distances between kept nodes scale by at most the scale range (plus jitter)
-    plain = dataclasses.replace(
-        TINY,
+    plain = TINY.replace(
         node_drop_max=0.0,
         occlusion_probability=0.0,
         jitter_m=0.0,
@@ -95,7 +93,7 @@ def test_train_writes_loadable_checkpoints_and_resumes(tmp_path: Path, sets: tup
     assert model.coordinates == "gravity" and model.pair_order == "mean"
 
     # resuming for one more epoch equals training two epochs straight
-    longer = dataclasses.replace(TINY, epochs=2)
+    longer = TINY.replace(epochs=2)
     resumed = Trainer(*sets, longer, out)
     assert resumed.resume() and resumed.epoch == 1
     resumed.run()
@@ -109,7 +107,7 @@ def test_train_writes_loadable_checkpoints_and_resumes(tmp_path: Path, sets: tup
 def test_resume_refuses_other_configuration(tmp_path: Path, sets: tuple[list, list]) -> None:
     out = tmp_path / "model.pt"
     Trainer(*sets, TINY, out).run()
-    other = Trainer(*sets, dataclasses.replace(TINY, learning_rate=0.5), out)
+    other = Trainer(*sets, TINY.replace(learning_rate=0.5), out)
     with pytest.raises(ConfigError, match="learning_rate"):
         other.resume()
 
@@ -122,7 +120,7 @@ def test_bad_training_config() -> None:
 
 
 def test_near_negatives_join_the_batch_and_the_ranking(tmp_path: Path, sets: tuple[list, list]) -> None:
-    cfg = dataclasses.replace(TINY, near_negative_m=12.0)
+    cfg = TINY.replace(near_negative_m=12.0)
     trainer = Trainer(*sets, cfg, tmp_path / "m.pt")
     a = trainer.train_arrays[0]
     anchors = np.arange(8)
