@@ -227,3 +227,28 @@ def test_written_files_get_normal_permissions(tmp_path: Path, umask: int):
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
     assert os.umask(old) == old  # the umask is left as it was
+
+
+def test_graphs_command_takes_the_detect_config(tmp_path: Path):
+    """The graph, keyframes and read sections a user sets for detect reach graph dumps too; the
+    command line (a flag, --set) wins over the file."""
+    from sgpr_logs.cli import main
+
+    log = street_log(tmp_path / "drive.mcap", n_scans=6)
+    cfg = tmp_path / "detect.yaml"
+    cfg.write_text(
+        "keyframes:\n  distance_m: 0.1\ngraph:\n  min_points: {pole: 100000}\nretrieval:\n  top_k: 2\n"
+    )
+    out = tmp_path / "g"
+    with pytest.raises(SystemExit) as done:
+        main(["graphs", str(log), "-o", str(out), "--config", str(cfg), "-q"])
+    assert done.value.code in (0, None)
+    rows = [line.split(",") for line in (out / "index.csv").read_text().splitlines()[1:]]
+    assert len(rows) == 6 and {int(r[3]) for r in rows} == {1}  # every scan; the poles are gone
+    again = tmp_path / "g2"
+    args = ["--config", str(cfg), "--keyframe-distance", "1", "--set", "graph.min_points={pole: 1}", "-q"]
+    with pytest.raises(SystemExit) as done:
+        main(["graphs", str(log), "-o", str(again), *args])
+    assert done.value.code in (0, None)
+    rows = [line.split(",") for line in (again / "index.csv").read_text().splitlines()[1:]]
+    assert len(rows) == 3 and {int(r[3]) for r in rows} == {4}
