@@ -15,6 +15,7 @@ from sgpr_logs.config import (
     ReadOptions,
     dump_config,
     load_config,
+    load_run_config,
     resolve_config,
 )
 from sgpr_logs.config.constants import AUTHORS_TOLERANCE_M, PAIR_ORDERS
@@ -203,3 +204,23 @@ def test_training_config_same_style_and_old_checkpoints() -> None:
     assert set(
         TrainConfig.model_fields["pair_order"].description.split(": ")[1].rstrip(".").split(", ")
     ) == set(PAIR_ORDERS)
+
+
+def test_a_run_folder_written_flat_by_an_older_version_still_loads(tmp_path) -> None:
+    """`evaluate` reads a results folder's own config.yaml: one written before the tree moves its
+    flat keys to their place (a user's --config file with them is refused, see above)."""
+    p = tmp_path / "config.yaml"
+    p.write_text(
+        "all_queries: true\ngeometry_min_inliers: 6\nkeyframe_distance_m: 2.0\nread:\n  gt_file: gt.txt\n"
+        "seed: 4\nthreshold: 0.7\nworkers: 1\n"
+    )
+    cfg = load_run_config(p)
+    assert cfg == resolve_config(
+        None,
+        {"all_queries": True, "min_inliers": 6, "distance_m": 2.0, "gt_file": "gt.txt"}
+        | {"verification": {"seed": 4, "min_inliers": 6}, "threshold": 0.7, "workers": 1},
+    )
+    p.write_text(dump_config(cfg))
+    assert load_run_config(p) == cfg
+    p.write_text("thresold: 0.7\n")
+    assert "unknown key 'thresold'" in _error(load_run_config, p)

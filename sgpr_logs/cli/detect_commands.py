@@ -256,7 +256,7 @@ def evaluate(
     from rich.table import Table
 
     from sgpr_logs.cli.output import print_json, status_console
-    from sgpr_logs.config import load_config
+    from sgpr_logs.config import load_run_config
     from sgpr_logs.pipeline import evaluate_results
     from sgpr_logs.writers.results_dir import check_output
 
@@ -267,7 +267,7 @@ def evaluate(
 
         model = SGPRModel.load(weights)
     elif (results_dir / "config.yaml").is_file():
-        cfg = load_config(results_dir / "config.yaml")
+        cfg = load_run_config(results_dir / "config.yaml")
         from sgpr_logs.model import SGPRModel
 
         model = SGPRModel.load(cfg.model.weights)

@@ -11,6 +11,7 @@ from sgpr_logs.config.files import (
     config_from_mapping,
     dump_config,
     load_config,
+    load_run_config,
     override_path,
     resolve_config,
 )
@@ -45,6 +46,7 @@ __all__ = [
     "help_default",
     "help_text",
     "load_config",
+    "load_run_config",
     "option_hint",
     "override_path",
     "resolve_config",

@@ -51,6 +51,19 @@ def load_config(path: str | Path, base: DetectConfig | None = None) -> DetectCon
     return config_from_mapping({} if data is None else data, base=base, path=path)
 
 
+def load_run_config(path: str | Path) -> DetectConfig:
+    """A results folder's own config.yaml, also one an older version wrote with flat keys
+    (`threshold:` for `retrieval.threshold`): a file we wrote, so its old keys are moved to their
+    place rather than refused (as a checkpoint's stored training config is read)."""
+    path = Path(path)
+    data = _parse(path)
+    if isinstance(data, dict):
+        table = old_keys(DetectConfig)
+        flat = {k: data.pop(k) for k in list(data) if k in table and k not in DetectConfig.model_fields}
+        data = _merge(data, nested({table[k]: v for k, v in flat.items()}))
+    return config_from_mapping({} if data is None else data, path=path)
+
+
 def config_from_mapping(
     data: Any, base: DetectConfig | None = None, path: str | Path | None = None
 ) -> DetectConfig:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sgpr_logs.config import DetectConfig, load_config
+from sgpr_logs.config import DetectConfig, load_run_config
 from sgpr_logs.detector import Matches, travelled_distance
 from sgpr_logs.errors import ConfigError, PoseError, SgprError
 from sgpr_logs.pipeline.outputs import pose_matrices
@@ -102,7 +102,7 @@ def evaluate_results(
         from sgpr_logs.writers.results_dir import check_output
 
         check_output(d, "detect", [gt_file], "RESULTS_DIR")  # before the work, and again at the end
-    cfg = load_config(d / "config.yaml")
+    cfg = load_run_config(d / "config.yaml")
     keyframes = pd.read_csv(d / "keyframes.csv")
     if gt_file is not None and gt_frame is None and str(gt_file) == str(cfg.read.gt_file):
         gt_frame = cfg.read.gt_frame  # the run's own file: in the frame the run said
