@@ -8,8 +8,16 @@ from typing import Annotated
 import typer
 
 from sgpr_logs.cli.app import app
+from sgpr_logs.config.training import TrainConfig
 
 _WEIGHTS_HELP = "Weights: an sgpr-logs checkpoint or the authors' model.pth (default: the shipped model)."
+_TRAIN = TrainConfig()  # train's defaults and help texts are the training config's
+
+
+def _help(name: str) -> str:
+    return TrainConfig.model_fields[name].description or ""
+
+
 _COORDS_HELP = "Override the node coordinates the weights expect: raw (authors') or gravity."
 
 
@@ -41,18 +49,18 @@ def train(
     logs: Annotated[list[Path], typer.Argument(help="Training logs with labelled clouds and ground truth.")],
     output: Annotated[Path, typer.Option("--output", "-o", help="Best model (by validation F1-max).")],
     val: Annotated[list[Path], typer.Option("--val", help="Validation log (repeatable); not a test log.")],
-    epochs: Annotated[int, typer.Option(help="Planned epochs (the learning rate decays over them).")] = 40,
-    seed: Annotated[int, typer.Option(help="Seed of sampling, augmentation and init.")] = 0,
-    coordinates: Annotated[str, typer.Option(help="Node coordinates: gravity or raw.")] = "gravity",
-    pair_order: Annotated[str, typer.Option(help="How the two score orders combine.")] = "mean",
-    anchors: Annotated[int, typer.Option(help="Anchor keyframes per batch (3x graphs).")] = 32,
-    anchors_per_epoch: Annotated[int, typer.Option(help="Anchors drawn per epoch (0: all keyframes).")] = 0,
-    near_negative: Annotated[
-        float, typer.Option(help="Also rank places 1.5 x 3 m .. this far below positives (0: off).")
-    ] = 0.0,
-    learning_rate: Annotated[float, typer.Option(help="Adam learning rate (cosine decay).")] = 1e-3,
+    epochs: Annotated[int, typer.Option(help=_help("epochs"))] = _TRAIN.epochs,
+    seed: Annotated[int, typer.Option(help=_help("seed"))] = _TRAIN.seed,
+    coordinates: Annotated[str, typer.Option(help=_help("coordinates"))] = _TRAIN.coordinates,
+    pair_order: Annotated[str, typer.Option(help=_help("pair_order"))] = _TRAIN.pair_order,
+    anchors: Annotated[int, typer.Option(help=_help("anchors_per_batch"))] = _TRAIN.anchors_per_batch,
+    anchors_per_epoch: Annotated[
+        int, typer.Option(help=_help("anchors_per_epoch"))
+    ] = _TRAIN.anchors_per_epoch,
+    near_negative: Annotated[float, typer.Option(help=_help("near_negative_m"))] = _TRAIN.near_negative_m,
+    learning_rate: Annotated[float, typer.Option(help=_help("learning_rate"))] = _TRAIN.learning_rate,
     time_budget: Annotated[float, typer.Option(help="Stop after this many minutes (0: none).")] = 0.0,
-    init_weights: Annotated[Path | None, typer.Option(help="Start from these weights.")] = None,
+    init_weights: Annotated[Path | None, typer.Option(help=_help("init_weights"))] = None,
     cache_dir: Annotated[
         Path | None, typer.Option(help="Cache each log's keyframe graphs here (one .npz per log).")
     ] = None,
