@@ -203,3 +203,13 @@ def test_a_pose_file_error_speaks_of_the_file_not_of_clouds(tmp_path: Path, caps
     assert exc.value.code == 2 and err.startswith(f"error: {bad}: line 1 has 3 columns; a ")
     assert ("ground-truth file" if option == "--gt-file" else "pose file") + " needs 8 columns" in err
     assert "cloud" not in err and err.endswith(f"(use {option})") and "\n" not in err
+
+
+def test_training_config_flags_are_train_options() -> None:
+    from sgpr_logs.config.base import flag_of
+    from sgpr_logs.config.training import TrainConfig
+
+    train = _flags(_commands()["train"])
+    flags = [flag_of(info) for info in TrainConfig.model_fields.values()]
+    assert len([f for f in flags if f]) >= 8
+    assert not {f for f in flags if f} - train
