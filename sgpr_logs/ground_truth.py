@@ -31,7 +31,7 @@ def _extrinsic_text(tf, body: str, frame: str) -> tuple[str, list[str]]:
 
 
 def describe_source(src, cloud_frame: str, fmt: str | None = None) -> dict[str, Any]:
-    """A sync._PoseSource of ground truth described for the summaries (`text` for people)."""
+    """A sync.sources.PoseSource of ground truth described for the summaries (`text` for people)."""
     cloud = cloud_frame or ""
     tf = src.tf
     info: dict[str, Any] = {"cloud_frame": cloud, "extrinsic": None, "extrinsic_from": []}
@@ -124,7 +124,8 @@ def frame_extrinsics(
     """(N, 4, 4) T_frame_lidar at the stamps from the log's TF (the code detect uses), and the
     description of the chain."""
     from sgpr_logs.reader import ReadOptions, open_log
-    from sgpr_logs.sync import TfTree, _PoseSource
+    from sgpr_logs.sync.sources import PoseSource
+    from sgpr_logs.sync.tf_tree import TfTree
 
     keep = {k: v for k, v in read.items() if k not in ("gt_file", "gt_frame", "gt_topic", "pose_file")}
     frame = frame.lstrip("/")
@@ -133,7 +134,7 @@ def frame_extrinsics(
         cloud = the_log.cloud_frame() or ""
         tol_ns = round(the_log.options.pose_tolerance_s * 1e9)
     name = f"ground-truth file {gt_file}"
-    src = _PoseSource(name, "file", None, tf, tol_ns, file_frame=frame, frame_option=OPTION)
+    src = PoseSource(name, "file", None, tf, tol_ns, file_frame=frame, frame_option=OPTION)
     out = np.empty((len(stamps_ns), 4, 4))
     for k, stamp in enumerate(np.asarray(stamps_ns, dtype=np.int64)):
         try:

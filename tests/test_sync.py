@@ -213,7 +213,7 @@ def _delayed(msgs: list[Msg], topics: set[str], delay_ns: int) -> list[Msg]:
 def test_one_pass_waits_for_late_pose_samples_and_a_late_static_extrinsic(
     tmp_path, fmt, window_s, caplog, monkeypatch
 ):
-    import sgpr_logs.sync as sync
+    import sgpr_logs.sync.stream as sync
 
     monkeypatch.setattr(sync, "PENDING_SECONDS", window_s)
     # Odometry 0.35 s late, and /tf_static only after the last cloud: every pose is still exact.
@@ -277,7 +277,7 @@ def test_keep_decodes_only_the_kept_clouds(tmp_path, monkeypatch):
 
 
 def test_pose_samples_later_than_the_cloud_window_read_the_poses_first(tmp_path, monkeypatch, caplog):
-    import sgpr_logs.sync as sync
+    import sgpr_logs.sync.stream as sync
 
     monkeypatch.setattr(sync, "PENDING_CLOUDS", 2)
     # Odometry 1 s late: more than 2 clouds (0.2 s) behind, so the clouds cannot wait for it.
@@ -294,7 +294,7 @@ def test_pose_samples_later_than_the_cloud_window_read_the_poses_first(tmp_path,
 def test_a_ground_truth_that_ends_early_stops_the_waiting_within_the_window(tmp_path, monkeypatch, caplog):
     import re
 
-    import sgpr_logs.sync as sync
+    import sgpr_logs.sync.stream as sync
 
     monkeypatch.setattr(sync, "PENDING_SECONDS", 0.25)
     # Ground truth stops after 0.3 s: it never covers the later clouds.
