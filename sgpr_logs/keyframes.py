@@ -145,3 +145,19 @@ def select_keyframes(
         if kf is not None:
             out.append(kf)
     return out
+
+
+class KeyframeFilter:
+    """A keyframer as the keep filter of `sync.posed_scans`: keyframing before decoding, so the
+    clouds between keyframes are never decoded; a kept cloud that decodes empty is retracted."""
+
+    def __init__(self, keyframer: Keyframer) -> None:
+        self.keyframer = keyframer
+        self.asked = 0  # clouds offered (placed on their pose)
+
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool:
+        self.asked += 1
+        return self.keyframer.accept(stamp_ns, pose, index) is not None
+
+    def retract(self) -> None:
+        self.keyframer.retract()

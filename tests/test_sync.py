@@ -230,16 +230,17 @@ def test_one_pass_waits_for_late_pose_samples_and_a_late_static_extrinsic(
     assert "behind the clouds" not in caplog.text and "does not link" not in caplog.text
 
 
-def test_one_pass_gives_the_two_pass_poses(tmp_path, monkeypatch):
+def test_one_pass_gives_the_two_pass_poses(tmp_path, monkeypatch, caplog):
+    import sgpr_logs.sync.stream as sync
+
     msgs = _delayed(sim_messages(n_scans=6), {"/odom"}, 120_000_000)
     path = write_log(tmp_path / "same.mcap", "mcap", msgs)
     with open_log(path) as log:
         one = list(posed_scans(log))
-    from sgpr_logs.reader.log import Log
-
-    monkeypatch.delattr(Log, "cloud_and_pose_stream")  # the fallback: poses first, then clouds
-    with open_log(path) as log:
+    monkeypatch.setattr(sync, "PENDING_CLOUDS", 0)  # no cloud may wait: poses first, then clouds
+    with caplog.at_level(logging.INFO), open_log(path) as log:
         two = list(posed_scans(log))
+    assert "reading the poses first" in caplog.text
     assert len(one) == len(two) == 6
     for a, b in zip(one, two, strict=True):
         assert a.scan.stamp_ns == b.scan.stamp_ns and a.extras == b.extras
@@ -264,13 +265,17 @@ def test_keep_decodes_only_the_kept_clouds(tmp_path, monkeypatch):
     monkeypatch.setattr(Log, "scan_of", counting)
     asked: list[int] = []
 
-    def keep(stamp_ns, pose, index):
-        asked.append(index)
-        np.testing.assert_allclose(pose, every[index].pose, atol=1e-12)  # placed before decoding
-        return index % 2 == 0
+    class EverySecond:
+        def __call__(self, stamp_ns, pose, index):
+            asked.append(index)
+            np.testing.assert_allclose(pose, every[index].pose, atol=1e-12)  # placed before decoding
+            return index % 2 == 0
+
+        def retract(self):
+            raise AssertionError("no kept cloud decodes empty here")
 
     with open_log(path) as log:
-        kept = list(posed_scans(log, keep))
+        kept = list(posed_scans(log, EverySecond()))
     assert asked == list(range(6))
     assert decoded == [0, 2, 4] == [ps.scan.index for ps in kept]
     np.testing.assert_array_equal(kept[1].scan.xyz, every[2].scan.xyz)
@@ -354,7 +359,7 @@ def test_the_first_cloud_decoded_failing_is_an_error_even_after_clouds_without_a
 def test_a_kept_cloud_that_decodes_empty_gives_its_keyframe_back(tmp_path):
     from reader_log_fixtures import PC2, xyz_label_cloud
 
-    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+    from sgpr_logs.keyframes import KeyframeConfig, KeyframeFilter, Keyframer
 
     msgs = []
     for m in sim_messages(n_scans=6):
@@ -377,11 +382,7 @@ def test_a_kept_cloud_that_decodes_empty_gives_its_keyframe_back(tmp_path):
                     if kf.accept(ps.scan.stamp_ns, ps.pose, ps.scan.index)
                 ]
 
-            def keep(stamp_ns, pose, index):
-                return kf.accept(stamp_ns, pose, index) is not None
-
-            keep.retract = kf.retract
-            out = [ps.scan.index for ps in posed_scans(log, keep)]
+            out = [ps.scan.index for ps in posed_scans(log, KeyframeFilter(kf))]
             assert kf.count == len(out)
             return out
 

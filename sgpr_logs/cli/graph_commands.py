@@ -91,7 +91,7 @@ def graphs(
 ) -> None:
     """Write one graph JSON per keyframe (named <keyframe>_<stamp_ns>.json) and index.csv."""
     from sgpr_logs.graph_io import GRAPH_FORMATS, write_keyframe_graphs
-    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+    from sgpr_logs.keyframes import KeyframeConfig, KeyframeFilter, Keyframer
     from sgpr_logs.label_maps import LabelMap
     from sgpr_logs.reader import open_log
     from sgpr_logs.reader.options import read_options
@@ -122,16 +122,7 @@ def graphs(
     check_output(folder, "graphs", [log, *inputs], "-o/--output")  # before opening the log
 
     opened = open_log(log, opts)
-    placed = 0
-
-    def keep(stamp_ns: int, pose, index: int) -> bool:
-        """Keyframing before decoding: the other clouds are never decoded."""
-        nonlocal placed
-        placed += 1
-        return keyframer.accept(stamp_ns, pose, index) is not None
-
-    keep.retract = keyframer.retract  # type: ignore[attr-defined]  # a kept cloud that decodes empty
-
+    keep = KeyframeFilter(keyframer)
     result = write_keyframe_graphs(
         posed_scans(opened, keep),
         folder,
@@ -142,5 +133,5 @@ def graphs(
         inputs=inputs,
     )
     if not quiet:
-        line = f"{result.keyframes} graphs from {placed} scans in {result.folder} ({result.index.name})"
+        line = f"{result.keyframes} graphs from {keep.asked} scans in {result.folder} ({result.index.name})"
         typer.echo(line, err=True)

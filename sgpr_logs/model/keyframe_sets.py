@@ -116,7 +116,7 @@ def keyframe_set_from_log(
     """Stream a log once: keyframes (pose-driven, as `detect` picks them), their graphs and
     ground-truth positions. Training needs ground truth; a log without it is a `PoseError`."""
     from sgpr_logs.errors import PoseError
-    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+    from sgpr_logs.keyframes import KeyframeConfig, KeyframeFilter, Keyframer
     from sgpr_logs.reader import ReadOptions, open_log
     from sgpr_logs.semantic_graph import build_graph
     from sgpr_logs.sync import posed_scans
@@ -126,12 +126,7 @@ def keyframe_set_from_log(
     keyframer = Keyframer(KeyframeConfig(distance_m=keyframe_distance_m))
     stamps, positions, graphs = [], [], []
     try:
-        # Keyframing before decoding: the clouds between keyframes are never decoded.
-        def keep(stamp_ns: int, pose: np.ndarray, index: int) -> bool:
-            return keyframer.accept(stamp_ns, pose, index) is not None
-
-        keep.retract = keyframer.retract  # type: ignore[attr-defined]  # a kept cloud that decodes empty
-        for ps in posed_scans(the_log, keep):
+        for ps in posed_scans(the_log, KeyframeFilter(keyframer)):
             if ps.gt_pose is None:
                 raise PoseError(
                     "training needs ground-truth poses", path=path, option="--gt-topic or --gt-file"

@@ -10,11 +10,14 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from sgpr_logs.config import DetectConfig
+
+if TYPE_CHECKING:
+    from sgpr_logs.sync import KeepFilter
 
 EMBED_BATCH = 256
 STAGES = ("model", "read", "keyframes", "graphs", "embed", "score", "geometry", "write", "evaluate")
@@ -48,7 +51,7 @@ def _real_open_log(path: Path, read: dict[str, Any]):
     return open_log(path, ReadOptions(**read))
 
 
-def _real_posed_scans(log_, keep: Callable[[int, np.ndarray, int], bool] | None = None) -> Iterator[Any]:
+def _real_posed_scans(log_, keep: KeepFilter | None = None) -> Iterator[Any]:
     from sgpr_logs.sync import posed_scans
 
     return posed_scans(log_, keep)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,10 @@ class CloudMessage:
     stamp_ns: int
     frame_id: str
     num_points: int  # width x height, before non-finite rows are dropped
+
+    @property
+    def topic(self) -> str:
+        return self.raw.topic
 
 
 @dataclass(frozen=True)
@@ -181,7 +185,9 @@ class Log:
             if scan is not None:
                 yield scan
 
-    def cloud_and_pose_stream(self, pose_topics: Iterable[str]) -> Iterator[CloudMessage | PoseSample]:
+    def cloud_and_pose_stream(
+        self, pose_topics: Iterable[str]
+    ) -> Generator[CloudMessage | PoseSample, None, None]:
         """One pass in file order over the cloud topic and the given pose / TF topics: pose samples,
         and clouds with their points left undecoded (labels from a field; a label topic needs the
         pairing of `scans`)."""

@@ -7,8 +7,8 @@ outside a stream's time range by more than `ReadOptions.pose_tolerance_s` is ski
 warning, never extrapolated.
 """
 
-from sgpr_logs.sync.stream import posed_scans
+from sgpr_logs.sync.stream import KeepFilter, posed_scans
 from sgpr_logs.sync.tf_tree import TfTree
 from sgpr_logs.sync.track import PoseTrack
 
-__all__ = ["PoseTrack", "TfTree", "posed_scans"]
+__all__ = ["KeepFilter", "PoseTrack", "TfTree", "posed_scans"]

@@ -4,16 +4,36 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from sgpr_logs.errors import PoseError
-from sgpr_logs.records import PoseSample, Scan
+from sgpr_logs.records import PoseSample
 from sgpr_logs.sync.tf_tree import TfTree
 from sgpr_logs.sync.track import PoseTrack, add_sample
 from sgpr_logs.transforms import pose_matrix
 
+if TYPE_CHECKING:
+    from sgpr_logs.reader.log import Log
+
 log = logging.getLogger(__name__)
+
+
+class CloudHead(Protocol):
+    """What placing a cloud reads of it before its points are decoded: the reader's
+    `CloudMessage` (the one-pass stream) or a decoded `Scan` (a label topic's pairing)."""
+
+    @property
+    def stamp_ns(self) -> int: ...
+    @property
+    def frame_id(self) -> str: ...
+    @property
+    def index(self) -> int: ...
+    @property
+    def num_points(self) -> int: ...
+    @property
+    def topic(self) -> str: ...
 
 
 @dataclass
@@ -68,7 +88,7 @@ class PoseSource:
             )
         return np.eye(4)
 
-    def pose(self, scan: Scan) -> np.ndarray | None:
+    def pose(self, scan: CloudHead) -> np.ndarray | None:
         if self.by_index is not None:
             if scan.index >= self.by_index.shape[0]:
                 return None
@@ -86,7 +106,7 @@ class PoseSource:
             return None
         return T_fixed_body @ T_body_lidar
 
-    def range_text(self, scan: Scan) -> str:
+    def range_text(self, scan: CloudHead) -> str:
         if self.by_index is not None:
             return f"scan indices 0..{self.by_index.shape[0] - 1}"
         if self.track is not None:
@@ -118,16 +138,21 @@ class _TopicTrack:
             log.warning("%s: samples in several frames (%s -> %s); using all", self.topic, parents, children)
 
 
-def _file_source(
-    path: str, name: str, tf: TfTree, tol_ns: int, option: str, frame: str | None = None
-) -> PoseSource:
-    """A TUM / KITTI file's poses: of the LiDAR itself, or of `frame` (then times the extrinsic
-    frame -> cloud frame from the log's TF; a frame TF does not link is an error)."""
+_FILE_NAMES = {"pose": "pose file", "gt": "ground-truth file"}
+
+
+def _file_source(role: str, path: str | None, tf: TfTree, tol_ns: int, frame: str | None) -> PoseSource:
+    """A TUM / KITTI file's poses (`role` "pose" or "gt"): of the LiDAR itself, or of `frame`
+    (then times the extrinsic frame -> cloud frame from the log's TF; a frame TF does not link
+    is an error)."""
     from sgpr_logs.reader.pose_files import read_pose_file
 
+    assert path is not None  # the roles name a file for a "file" source
+    option = f"--{role}-file"
+    name = f"{_FILE_NAMES[role]} {path}"
     table = read_pose_file(path, option=option)
     frame = (frame or "").lstrip("/")
-    frame_option = option.replace("-file", "-frame")
+    frame_option = f"--{role}-frame"
     if table.stamps_ns is None:
         mats = np.stack(
             [pose_matrix(t, q) for t, q in zip(table.translations, table.quaternions, strict=True)]
@@ -156,7 +181,7 @@ class PoseInputs:
     `final=True`, after the last sample, a source that cannot exist is a PoseError naming the
     option that fixes it."""
 
-    def __init__(self, log_) -> None:
+    def __init__(self, log_: Log) -> None:
         self.log_ = log_
         self.roles = roles = log_.roles
         self.tol_ns = round(log_.options.pose_tolerance_s * 1e9)
@@ -173,11 +198,10 @@ class PoseInputs:
         self.topics = sorted(set(roles.tf_topics) | set(self.tracks))
         self._pose: PoseSource | None = None
         self._gt: PoseSource | None = None
-        pose_frame = getattr(log_.options, "pose_frame", None)
-        gt_frame = getattr(log_.options, "gt_frame", None)
+        options = log_.options
         for role, frame, source in (
-            ("pose", pose_frame, roles.pose_source),
-            ("gt", gt_frame, roles.gt_source),
+            ("pose", options.pose_frame, roles.pose_source),
+            ("gt", options.gt_frame, roles.gt_source),
         ):
             if frame and source != "file":
                 raise PoseError(
@@ -187,23 +211,9 @@ class PoseInputs:
                     option=f"--{role}-file, or drop --{role}-frame",
                 )
         if roles.pose_source == "file":
-            self._pose = _file_source(
-                roles.pose_file,
-                f"pose file {roles.pose_file}",
-                self.tf,
-                self.tol_ns,
-                "--pose-file",
-                pose_frame,
-            )
+            self._pose = _file_source("pose", roles.pose_file, self.tf, self.tol_ns, options.pose_frame)
         if roles.gt_source == "file":
-            self._gt = _file_source(
-                roles.gt_file,
-                f"ground-truth file {roles.gt_file}",
-                self.tf,
-                self.tol_ns,
-                "--gt-file",
-                gt_frame,
-            )
+            self._gt = _file_source("gt", roles.gt_file, self.tf, self.tol_ns, options.gt_frame)
 
     def add(self, s: PoseSample) -> None:
         track = self.tracks.get(s.topic)
@@ -218,7 +228,8 @@ class PoseInputs:
         for track in self.tracks.values():
             track.warn_if_mixed()
 
-    def _topic(self, topic: str, final: bool, option: str) -> PoseSource | None:
+    def _topic(self, topic: str | None, final: bool, option: str) -> PoseSource | None:
+        assert topic is not None  # the roles name the topic of a "topic" source
         track = self.tracks[topic].track
         if track is None:
             if final:
@@ -269,7 +280,10 @@ class PoseInputs:
                 return False
         if self.roles.pose_source != "topic":
             return self.roles.pose_source == "file"
-        body = self.tracks[self.roles.pose_topic].track.child  # type: ignore[union-attr]
+        assert self.roles.pose_topic is not None  # the roles name the topic of a "topic" source
+        track = self.tracks[self.roles.pose_topic].track
+        assert track is not None  # the loop above returned False for a topic without samples
+        body = track.child
         return self._linked(body, frame, stamp_ns)
 
     def _linked(self, body: str, frame: str, stamp_ns: int) -> bool:

@@ -6,12 +6,16 @@ import logging
 from collections import deque
 from collections.abc import Callable, Iterator
 from functools import partial
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from sgpr_logs.errors import CloudError
 from sgpr_logs.records import PosedScan, PoseSample, Scan
-from sgpr_logs.sync.sources import PoseInputs
+from sgpr_logs.sync.sources import CloudHead, PoseInputs
+
+if TYPE_CHECKING:
+    from sgpr_logs.reader.log import CloudMessage, Log
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +29,7 @@ PENDING_SECONDS = 2.0
 class _Placer:
     """Gives clouds their pose as they are released, counting what it skips."""
 
-    def __init__(self, log_, inputs: PoseInputs, keep: Keep | None) -> None:
+    def __init__(self, log_: Log, inputs: PoseInputs, keep: KeepFilter | None) -> None:
         self.log_, self.inputs, self.keep = log_, inputs, keep
         self.skipped_pose = self.skipped_empty = self.missing_gt = self.posed = 0
         self.clouds = self.yielded = 0
@@ -33,12 +37,10 @@ class _Placer:
         self.first_skip: str | None = None
         self.frame = ""
 
-    def place(self, head, decode: Callable[[], Scan | None]) -> Iterator[PosedScan]:
+    def place(self, head: CloudHead, decode: Callable[[], Scan | None]) -> Iterator[PosedScan]:
         """`head`: stamp_ns, frame_id, index and num_points of a cloud; `decode` gives its Scan."""
         self.frame = self.frame or head.frame_id
-        self.topic = (
-            self.topic or getattr(head, "topic", "") or getattr(getattr(head, "raw", None), "topic", "")
-        )
+        self.topic = self.topic or head.topic
         self.clouds += 1
         if head.num_points == 0:
             self.skipped_empty += 1
@@ -64,9 +66,8 @@ class _Placer:
         scan = decode()
         if scan is None or scan.num_points == 0:
             self.skipped_empty += scan is not None
-            retract = getattr(self.keep, "retract", None)
-            if retract is not None:  # kept on its pose, but there is nothing to keep
-                retract()
+            if self.keep is not None:  # kept on its pose, but there is nothing to keep
+                self.keep.retract()
             return
         extras = {"fixed_frame": pose_src.fixed_frame}  # type: ignore[union-attr]
         if gt_src is not None:
@@ -111,10 +112,16 @@ class _Placer:
             )
 
 
-Keep = Callable[[int, np.ndarray, int], bool]
+class KeepFilter(Protocol):
+    """Which placed clouds to decode (a keyframe filter), asked before their points are decoded."""
+
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool: ...
+
+    def retract(self) -> None:
+        """Take back the cloud just kept: it decoded empty or not at all."""
 
 
-def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
+def posed_scans(log_: Log, keep: KeepFilter | None = None) -> Iterator[PosedScan]:
     """Scans with `pose` = T_fixed_lidar (fixed frame of the pose role) and `gt_pose` =
     T_world_lidar of the ground truth (or None). Scans without a pose, and empty clouds, are
     skipped with a warning.
@@ -122,25 +129,24 @@ def posed_scans(log_, keep: Keep | None = None) -> Iterator[PosedScan]:
     `keep(stamp_ns, pose, index)`, when given, is asked for every placed cloud in order before its
     points are decoded; only the clouds it keeps are decoded and yielded (keyframing this way
     skips decoding the others). A kept cloud that decodes empty or not at all is handed back
-    through `keep.retract()` when `keep` has one (a keyframer takes the keyframe back).
+    through `keep.retract()` (a keyframer takes the keyframe back).
 
     The log is read once: clouds wait, undecoded, until the pose streams have samples past their
     stamp (at most PENDING_CLOUDS of them, over at most PENDING_SECONDS). A log whose clouds must
-    be paired with a label topic is read twice instead (poses first), as is any reader without
-    the interleaved stream.
+    be paired with a label topic is read twice instead (poses first), as is one posed by a TF
+    chain.
     """
     inputs = PoseInputs(log_)
     placer = _Placer(log_, inputs, keep)
-    stream = getattr(log_, "cloud_and_pose_stream", None)
     roles = log_.roles
-    if stream is None or getattr(roles, "label_topic", None) or roles.pose_source == "tf":
+    if roles.label_topic or roles.pose_source == "tf":
         # A label topic needs its pairing; a TF chain can gain links (a new root) at any time.
         yield from _two_passes(log_, placer, 0)
         return
-    pending: deque = deque()
+    pending: deque[CloudMessage] = deque()
     span_ns = round(PENDING_SECONDS * 1e9)
     again_from: int | None = None
-    items = stream(inputs.topics)
+    items = log_.cloud_and_pose_stream(inputs.topics)
     try:
         for item in items:
             if isinstance(item, PoseSample):
@@ -186,7 +192,7 @@ def _given(scan: Scan) -> Scan:
     return scan
 
 
-def _two_passes(log_, placer: _Placer, first_index: int) -> Iterator[PosedScan]:
+def _two_passes(log_: Log, placer: _Placer, first_index: int) -> Iterator[PosedScan]:
     """Every pose sample first, then the clouds from `first_index` on (a label topic's pairing
     needs `scans()`; otherwise undecoded clouds, so `keep` still spares decoding)."""
     inputs = placer.inputs
@@ -195,13 +201,12 @@ def _two_passes(log_, placer: _Placer, first_index: int) -> Iterator[PosedScan]:
     inputs.finish()
     inputs.pose_source(log_.cloud_frame() or "", final=True)
     inputs.gt_source(final=True)
-    stream = getattr(log_, "cloud_and_pose_stream", None)
-    if stream is None or getattr(log_.roles, "label_topic", None):
+    if log_.roles.label_topic:
         for scan in log_.scans():
             if scan.index >= first_index:
                 yield from placer.place(scan, partial(_given, scan))
     else:
-        for cloud in stream([]):
-            if cloud.index >= first_index:
+        for cloud in log_.cloud_and_pose_stream([]):  # no pose topics: clouds only
+            if not isinstance(cloud, PoseSample) and cloud.index >= first_index:
                 yield from placer.place(cloud, partial(log_.scan_of, cloud))
     placer.finish()
