@@ -285,7 +285,7 @@ def test_real_semantickitti_scans(shared_data: Path, frame: str, nodes: int):
 
 
 def test_exact_check_in_small_chunks_gives_the_same_clusters(monkeypatch):
-    import sgpr_logs.semantic_graph as sg
+    import sgpr_logs.graph.clustering as sg
 
     rng = np.random.default_rng(11)
     points = rng.uniform(-3, 3, size=(2500, 3)) * [1, 1, 0.2]
@@ -303,7 +303,7 @@ def test_exact_check_in_small_chunks_gives_the_same_clusters(monkeypatch):
 
 def test_slow_paths_for_huge_extents_give_the_same_clusters(monkeypatch):
     """Keys that would overflow packed int64 take lexsort / argsort / a Chebyshev tree instead."""
-    import sgpr_logs.semantic_graph as sg
+    import sgpr_logs.graph.clustering as sg
 
     rng = np.random.default_rng(5)
     n = 2500
@@ -325,7 +325,7 @@ def test_slow_paths_for_huge_extents_give_the_same_clusters(monkeypatch):
 
 
 def test_cell_pairs_are_all_cells_within_2_on_every_axis():
-    from sgpr_logs.semantic_graph import _cell_pairs
+    from sgpr_logs.graph.clustering import _cell_pairs
 
     rng = np.random.default_rng(2)
     for spread, n in ((4, 150), (12, 800), (40, 400)):
@@ -340,7 +340,7 @@ def test_cell_pairs_are_all_cells_within_2_on_every_axis():
 
 
 def test_components_match_scipy_and_number_by_smallest_node():
-    from sgpr_logs.semantic_graph import _components
+    from sgpr_logs.graph.clustering import _components
 
     rng = np.random.default_rng(4)
     for n, m in ((1, 0), (50, 0), (200, 150), (500, 2000), (300, 299)):
