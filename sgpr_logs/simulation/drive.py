@@ -15,7 +15,8 @@ from scipy.spatial.transform import Rotation
 
 from sgpr_logs.errors import ConfigError
 from sgpr_logs.simulation.scene import Boxes
-from sgpr_logs.simulation.town import Town, _Builder
+from sgpr_logs.simulation.town import Town
+from sgpr_logs.simulation.town_objects import Builder
 
 ROUTE_PARTS = ("loop-ccw", "loop-cw", "excursion", "detour")
 # Loop, long excursion, the loop the other way round twice (a reverse and a same-direction
@@ -317,7 +318,7 @@ class Traffic:
     def __init__(self, path: Path, times: np.ndarray, cfg: DriveConfig, rng: np.random.Generator) -> None:
         self.path, self.times, self.cfg = path, times, cfg
         self.movers: list[_Mover] = []
-        b = _Builder(next_instance=60000)
+        b = Builder(next_instance=60000)
         total = float(path.s[-1])
         duration = float(times[-1])
         n_on = rng.poisson(cfg.oncoming_per_km * total / 1000.0 * 1.5)
@@ -345,7 +346,7 @@ class Traffic:
             t += span
 
     @staticmethod
-    def _mover(b: _Builder, rng, s0, speed, side, t_on, t_off, lead) -> _Mover:
+    def _mover(b: Builder, rng, s0, speed, side, t_on, t_off, lead) -> _Mover:
         start = len(b.boxes)
         kind = str(rng.choice(["car", "truck", "other"], p=[0.91, 0.05, 0.04]))
         b.vehicle(rng, 0.0, 0.0, 0.0, kind, moving=True)

@@ -7,13 +7,23 @@ Some blocks reuse another block's layout seed, so similar-looking places exist (
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from sgpr_logs.errors import ConfigError
 from sgpr_logs.simulation import scene as sc
-from sgpr_logs.simulation.scene import Boxes, Cylinders, Ellipsoids, GroundRaster, Scene
+from sgpr_logs.simulation.scene import Scene
+from sgpr_logs.simulation.town_blocks import (
+    Side,
+    block_sides,
+    commercial_side,
+    furnish_street_side,
+    industrial_side,
+    park_block,
+    residential_side,
+)
+from sgpr_logs.simulation.town_objects import Builder, Painter
 
 BLOCK_STYLES = ("residential", "commercial", "park", "industrial")
 MIN_BLOCK_M = 20.0
@@ -92,136 +102,6 @@ class Town:
     block_templates: np.ndarray  # (nx-1, ny-1) layout seed used
 
 
-@dataclass
-class _Builder:
-    """Accumulates primitives as rows; turned into arrays once."""
-
-    boxes: list[tuple] = field(default_factory=list)
-    cyl: list[tuple] = field(default_factory=list)
-    ell: list[tuple] = field(default_factory=list)
-    next_instance: int = 1
-
-    def instance(self) -> int:
-        self.next_instance += 1
-        return (self.next_instance - 1) % 65535 + 1
-
-    def box(self, cx, cy, z0, sx, sy, sz, yaw, cls, inst=0, present=(0.0, 2.0)) -> None:
-        self.boxes.append(
-            (
-                cx,
-                cy,
-                z0 + sz / 2,
-                sx / 2,
-                sy / 2,
-                sz / 2,
-                yaw,
-                int(sc.make_label(cls, inst)),
-                present[0],
-                present[1],
-            )
-        )
-
-    def cylinder(self, x, y, z0, z1, r, cls, inst=0) -> None:
-        self.cyl.append((x, y, z0, z1, r, int(sc.make_label(cls, inst))))
-
-    def ellipsoid(self, x, y, z, rx, ry, rz, cls) -> None:
-        self.ell.append((x, y, z, rx, ry, rz, int(sc.make_label(cls))))
-
-    def tree(self, rng, x, y, scale=1.0) -> None:
-        trunk_r = rng.uniform(0.15, 0.32) * scale
-        base = rng.uniform(1.1, 2.6) * scale
-        rxy = rng.uniform(2.0, 4.0) * scale
-        rz = rng.uniform(1.8, 3.2) * scale
-        self.cylinder(x, y, 0.0, base + rz * 0.6, trunk_r, sc.TRUNK)
-        self.ellipsoid(
-            x + rng.normal(0, 0.2),
-            y + rng.normal(0, 0.2),
-            base + rz * 0.9,
-            rxy,
-            rxy * rng.uniform(0.85, 1.15),
-            rz,
-            sc.VEGETATION,
-        )
-
-    def bush(self, rng, x, y) -> None:
-        r = rng.uniform(0.7, 1.8)
-        self.ellipsoid(x, y, r * 0.55, r, r * rng.uniform(0.7, 1.3), r * rng.uniform(0.5, 0.9), sc.VEGETATION)
-
-    def vehicle(self, rng, x, y, yaw, kind: str, present=(0.0, 2.0), moving: bool = False) -> None:
-        inst = self.instance()
-        if kind == "car":
-            L, W, H = rng.uniform(3.9, 4.9), rng.uniform(1.7, 1.9), rng.uniform(1.4, 1.6)
-            cls = sc.MOVING_CAR if moving else sc.CAR
-            body_h = H * 0.55
-            self.box(x, y, 0.28, L, W, body_h - 0.28 + 0.3, yaw, cls, inst, present)
-            c, s = np.cos(yaw), np.sin(yaw)
-            off = rng.uniform(-0.3, 0.1) * L
-            self.box(
-                x + c * off,
-                y + s * off,
-                body_h + 0.3,
-                L * 0.55,
-                W * 0.9,
-                H - body_h - 0.3 + 0.05,
-                yaw,
-                cls,
-                inst,
-                present,
-            )
-        elif kind == "truck":
-            L, W, H = rng.uniform(6.5, 9.5), rng.uniform(2.3, 2.5), rng.uniform(2.8, 3.6)
-            c, s = np.cos(yaw), np.sin(yaw)
-            cls = sc.MOVING_TRUCK if moving else sc.TRUCK
-            self.box(x - c * 1.1, y - s * 1.1, 0.45, L - 2.2, W, H - 0.45, yaw, cls, inst, present)
-            self.box(x + c * (L / 2 - 1.0), y + s * (L / 2 - 1.0), 0.45, 2.0, W, 2.4, yaw, cls, inst, present)
-        else:  # other-vehicle: vans, trailers, caravans
-            L, W, H = rng.uniform(4.8, 6.5), rng.uniform(1.9, 2.2), rng.uniform(2.0, 2.7)
-            cls = sc.MOVING_OTHER_VEHICLE if moving else sc.OTHER_VEHICLE
-            self.box(x, y, 0.3, L, W, H - 0.3, yaw, cls, inst, present)
-
-    def pole(self, x, y, h, r=0.1) -> None:
-        self.cylinder(x, y, 0.0, h, r, sc.POLE)
-
-    def sign(self, rng, x, y, yaw) -> None:
-        h = rng.uniform(2.6, 3.2)
-        self.cylinder(x, y, 0.0, h, 0.04, sc.POLE)
-        self.box(x, y, h - 0.7, 0.06, rng.uniform(0.6, 0.9), 0.7, yaw, sc.TRAFFIC_SIGN)
-
-    def to_scene(self, ground: GroundRaster) -> Scene:
-        b = np.array(self.boxes, dtype=np.float64).reshape(-1, 10)
-        c = np.array(self.cyl, dtype=np.float64).reshape(-1, 6)
-        e = np.array(self.ell, dtype=np.float64).reshape(-1, 7)
-        boxes = Boxes(
-            b[:, 0:3].copy(), b[:, 3:6].copy(), b[:, 6].copy(), b[:, 7].astype(np.uint32), b[:, 8:10].copy()
-        )
-        cyl = Cylinders(c[:, 0:2].copy(), c[:, 2:4].copy(), c[:, 4].copy(), c[:, 5].astype(np.uint32))
-        ell = Ellipsoids(e[:, 0:3].copy(), e[:, 3:6].copy(), e[:, 6].astype(np.uint32))
-        return Scene(boxes, cyl, ell, ground)
-
-
-class _Painter:
-    """Paints ground classes into the raster with rectangles (axis-aligned or along a side)."""
-
-    def __init__(self, lo: np.ndarray, hi: np.ndarray, res: float) -> None:
-        self.origin = lo
-        self.res = res
-        w, h = np.ceil((hi - lo) / res).astype(int)
-        self.cls = np.full((h, w), sc.TERRAIN, np.uint16)
-        self.height = np.full((h, w), 0.12, np.float32)
-
-    def rect(self, x0, y0, x1, y1, cls, height) -> None:
-        i0, j0 = np.floor((np.array([min(x0, x1), min(y0, y1)]) - self.origin) / self.res).astype(int)
-        i1, j1 = np.ceil((np.array([max(x0, x1), max(y0, y1)]) - self.origin) / self.res).astype(int)
-        h, w = self.cls.shape
-        i0, i1 = np.clip([i0, i1], 0, w)
-        j0, j1 = np.clip([j0, j1], 0, h)
-        self.cls[j0:j1, i0:i1] = cls
-        self.height[j0:j1, i0:i1] = height
-
-    def raster(self) -> GroundRaster:
-        return GroundRaster(self.origin.astype(np.float64), self.res, self.cls, self.height)
-
-
 def _street(rng: np.random.Generator, axis: int, coord: float, cfg: TownConfig) -> Street:
     parking = 2.2 if rng.random() < 0.8 else 0.0
     return Street(
@@ -236,251 +116,6 @@ def _street(rng: np.random.Generator, axis: int, coord: float, cfg: TownConfig) 
     )
 
 
-@dataclass(frozen=True)
-class _Side:
-    """One block side facing a street: corner origin, unit direction along it, inward normal."""
-
-    origin: np.ndarray
-    along: np.ndarray
-    inward: np.ndarray
-    length: float
-    street: Street
-
-    def at(self, u: float, v: float) -> tuple[float, float]:
-        p = self.origin + self.along * u + self.inward * v
-        return float(p[0]), float(p[1])
-
-    @property
-    def yaw(self) -> float:
-        return float(np.arctan2(self.along[1], self.along[0]))
-
-    def rect(self, painter: _Painter, u0, u1, v0, v1, cls, height) -> None:
-        ax, ay = self.at(u0, v0)
-        bx, by = self.at(u1, v1)
-        painter.rect(ax, ay, bx, by, cls, height)
-
-
-def _block_sides(x0, y0, x1, y1, sx0, sx1, sy0, sy1) -> list[_Side]:
-    """Sides of block [x0,x1]x[y0,y1]; each runs counter-clockwise with the block on its left."""
-    return [
-        _Side(np.array([x0, y0]), np.array([1.0, 0.0]), np.array([0.0, 1.0]), x1 - x0, sy0),  # south
-        _Side(np.array([x1, y0]), np.array([0.0, 1.0]), np.array([-1.0, 0.0]), y1 - y0, sx1),  # east
-        _Side(np.array([x1, y1]), np.array([-1.0, 0.0]), np.array([0.0, -1.0]), x1 - x0, sy1),  # north
-        _Side(np.array([x0, y1]), np.array([0.0, -1.0]), np.array([1.0, 0.0]), y1 - y0, sx0),  # west
-    ]
-
-
-def _change_span(rng: np.random.Generator, share: float) -> list[tuple[float, float]]:
-    """Presence spans (fractions of the drive) of one parking slot's vehicle(s)."""
-    if rng.random() >= share:
-        return [(0.0, 2.0)]
-    a = float(rng.uniform(0.1, 0.9))
-    mode = rng.integers(3)
-    if mode == 0:
-        return [(a, 2.0)]  # appears
-    if mode == 1:
-        return [(0.0, a)]  # vanishes
-    return [(0.0, a), (a, 2.0)]  # moves (second one shifted)
-
-
-def _furnish_street_side(
-    b: _Builder, p: _Painter, rng, side: _Side, cfg: TownConfig, driveways: list[tuple[float, float]]
-) -> None:
-    """Street trees, light poles, signs, parked vehicles, bins and people along one block side."""
-    st = side.street
-    curb_v = -(st.verge + st.sidewalk)  # v of the curb line (block edge is v = 0)
-    L = side.length
-    # Street trees in the verge, at the sidewalk's curb edge, or in pits between parking bays
-    # (then no car parks there).
-    lane_v = -(st.verge + st.sidewalk) - (st.parking / 2 if st.parking else 1.1)
-    in_lane = st.parking > 0 and rng.random() < 0.5
-    blocked = list(driveways)
-    if st.tree_spacing > 0:
-        u = rng.uniform(2.0, st.tree_spacing)
-        while u < L - 2.0:
-            if not any(d0 - 1.0 < u < d1 + 1.0 for d0, d1 in driveways):
-                v = lane_v if in_lane else curb_v + (st.verge / 2 if st.verge else 0.7)
-                b.tree(rng, *side.at(u + rng.normal(0, 0.2), v))
-                if in_lane:
-                    blocked.append((u - 0.6, u + 0.6))
-            u += st.tree_spacing * rng.uniform(0.8, 1.25)
-    # Light poles at the curb.
-    u = rng.uniform(3.0, 20.0)
-    while u < L - 3.0:
-        b.pole(*side.at(u, curb_v + 0.35), rng.uniform(5.5, 8.5), rng.uniform(0.08, 0.13))
-        u += rng.uniform(18.0, 35.0)
-    # Signs near the corners.
-    for u in (rng.uniform(1.5, 6.0), L - rng.uniform(1.5, 6.0)):
-        if rng.random() < 0.35:
-            b.sign(rng, *side.at(u, curb_v + 0.4), side.yaw + rng.normal(0, 0.3))
-    # Bins and other objects on the sidewalk, people walking.
-    for _ in range(rng.poisson(L / 60.0)):
-        x, y = side.at(rng.uniform(0, L), -rng.uniform(0.3, st.sidewalk - 0.3))
-        b.box(x, y, 0.12, 0.6, 0.6, rng.uniform(0.9, 1.2), side.yaw, sc.OTHER_OBJECT)
-    for _ in range(rng.poisson(L / 80.0)):
-        x, y = side.at(rng.uniform(0, L), -rng.uniform(0.3, st.sidewalk - 0.3))
-        b.cylinder(x, y, 0.12, rng.uniform(1.55, 1.9), 0.25, sc.PERSON, b.instance())
-    # Parked vehicles along the curb, in the parking lane or on the road edge.
-    u = rng.uniform(4.0, 9.0)
-    while u < L - 6.0:
-        kind = rng.choice(["car", "truck", "other"], p=[0.978, 0.01, 0.012])
-        length = {"car": 4.6, "truck": 8.5, "other": 5.8}[kind]
-        centre = u + length / 2
-        clear = not any(
-            d0 - 1.0 < centre + length / 2 and centre - length / 2 < d1 + 1.0 for d0, d1 in blocked
-        )
-        if clear and rng.random() < st.occupancy:
-            spans = _change_span(rng, cfg.change_share)
-            for k, span in enumerate(spans):
-                du = rng.uniform(1.5, 4.0) * (1 if k else 0)
-                x, y = side.at(centre + du, lane_v + rng.normal(0, 0.12))
-                yaw = side.yaw + rng.normal(0, 0.03) + (np.pi if rng.random() < 0.5 else 0.0)
-                b.vehicle(rng, x, y, yaw, kind, present=span)
-        elif clear and rng.random() < cfg.change_share * 0.3:
-            x, y = side.at(centre, lane_v)
-            b.vehicle(rng, x, y, side.yaw, "car", present=(float(rng.uniform(0.1, 0.9)), 2.0))
-        u += length + rng.uniform(0.5, 1.8)
-
-
-def _residential_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: float) -> list[tuple]:
-    """Detached houses set back behind front yards, with gaps, driveways, fences, bushes."""
-    driveways = []
-    st = side.street
-    u = rng.uniform(0.0, 6.0)
-    while u < side.length - 10.0:
-        lot = rng.uniform(12.0, 22.0)
-        gap = rng.uniform(2.5, 6.0)
-        w = min(lot - gap, side.length - u - 2.0)
-        setback = rng.uniform(1.5, 5.5)
-        depth = min(rng.uniform(9.0, 14.0), depth_max - setback)
-        if w > 6.0 and depth > 5.0:
-            x, y = side.at(u + gap / 2 + w / 2, setback + depth / 2)
-            b.box(x, y, 0.0, w, depth, rng.uniform(6.0, 13.0), side.yaw, sc.BUILDING)
-        if rng.random() < 0.45:  # paved front yard
-            side.rect(p, u, u + lot, 0.0, setback, sc.SIDEWALK, 0.12)
-        has_drive = rng.random() < 0.6
-        if has_drive:
-            d0 = u + gap / 2 - 3.4 if rng.random() < 0.5 else u + gap / 2 + w + 0.2
-            d0 = float(np.clip(d0, 0.5, side.length - 4.0))
-            driveways.append((d0, d0 + 3.2))
-            side.rect(p, d0, d0 + 3.2, -(st.verge + st.sidewalk), setback + 3.0, sc.ROAD, 0.05)
-        style = rng.random()
-        if style < 0.12:  # front fence with a gate
-            fu0, fu1 = u, u + lot
-            if has_drive:
-                d0, d1 = driveways[-1]
-                segs = [(fu0, min(d0, fu1)), (max(d1, fu0), fu1)]
-            else:
-                segs = [(fu0, fu0 + lot * 0.45), (fu0 + lot * 0.45 + 1.2, fu1)]
-            h = rng.uniform(0.9, 1.7)
-            for s0, s1 in segs:
-                if s1 - s0 > 1.0:
-                    x, y = side.at((s0 + s1) / 2, 0.4)
-                    b.box(x, y, 0.12, s1 - s0, 0.08, h, side.yaw, sc.FENCE)
-        elif style < 0.75:  # hedge along the front, cut at the driveway
-            span = lot * rng.uniform(0.5, 0.8)
-            x, y = side.at(u + lot - span / 2 - 0.5, rng.uniform(0.6, 1.2))
-            b.box(x, y, 0.12, span, rng.uniform(0.7, 1.3), rng.uniform(1.0, 2.3), side.yaw, sc.VEGETATION)
-        if rng.random() < 0.15:  # side fence between lots
-            x, y = side.at(u + lot, setback / 2 + depth / 2)
-            b.box(x, y, 0.12, 0.08, setback + depth, rng.uniform(1.2, 1.9), side.yaw, sc.FENCE)
-        for _ in range(rng.integers(1, 5)):
-            b.bush(rng, *side.at(u + rng.uniform(1.0, lot - 1.0), rng.uniform(1.0, max(1.2, setback - 1.0))))
-        if rng.random() < 0.45:
-            b.tree(rng, *side.at(u + rng.uniform(1.0, lot - 1.0), rng.uniform(1.5, setback + 0.5)))
-        if rng.random() < 0.4:  # car in the driveway or yard
-            d0, d1 = driveways[-1] if has_drive else (u + 1.0, u + 3.0)
-            b.vehicle(
-                rng, *side.at((d0 + d1) / 2, setback + rng.uniform(-1.0, 1.0)), side.yaw + np.pi / 2, "car"
-            )
-        u += lot
-    return driveways
-
-
-def _commercial_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: float) -> list[tuple]:
-    """Facades close to the sidewalk, sometimes touching, sometimes with alleys; paved fronts."""
-    driveways = []
-    st = side.street
-    setback = rng.uniform(0.5, 3.0)
-    ground = sc.OTHER_GROUND if rng.random() < 0.3 else sc.SIDEWALK
-    side.rect(p, 0, side.length, 0, setback, ground, 0.12)
-    u = rng.uniform(0.0, 4.0)
-    while u < side.length - 8.0:
-        w = min(rng.uniform(10.0, 32.0), side.length - u - 1.0)
-        depth = min(rng.uniform(12.0, 25.0), depth_max - setback)
-        if w > 5.0 and depth > 5.0:
-            x, y = side.at(u + w / 2, setback + depth / 2)
-            b.box(x, y, 0.0, w, depth, rng.uniform(7.0, 22.0), side.yaw, sc.BUILDING)
-        gap = 0.0 if rng.random() < 0.45 else rng.uniform(3.0, 7.0)
-        if gap > 4.0 and rng.random() < 0.6:
-            driveways.append((u + w + 0.3, u + w + gap - 0.3))
-            side.rect(
-                p, u + w + 0.3, u + w + gap - 0.3, -(st.verge + st.sidewalk), setback + 10.0, sc.ROAD, 0.05
-            )
-        if rng.random() < 0.2:
-            b.tree(rng, *side.at(u + rng.uniform(0, w), setback * 0.5), scale=0.8)
-        u += w + gap
-    return driveways
-
-
-def _industrial_side(b: _Builder, p: _Painter, rng, side: _Side, depth_max: float) -> list[tuple]:
-    """Large halls behind fenced yards with trucks and trailers."""
-    driveways = []
-    st = side.street
-    u = rng.uniform(0.0, 6.0)
-    while u < side.length - 15.0:
-        w = min(rng.uniform(25.0, 55.0), side.length - u - 2.0)
-        yard = rng.uniform(6.0, 14.0)
-        depth = min(rng.uniform(15.0, 30.0), depth_max - yard)
-        side.rect(p, u, u + w, 0.0, yard, sc.PARKING, 0.05)
-        if depth > 6.0:
-            x, y = side.at(u + w / 2, yard + depth / 2)
-            b.box(x, y, 0.0, w - 2.0, depth, rng.uniform(6.0, 12.0), side.yaw, sc.BUILDING)
-        gate = u + rng.uniform(2.0, max(2.5, w - 8.0))
-        driveways.append((gate, gate + 6.0))
-        side.rect(p, gate, gate + 6.0, -(st.verge + st.sidewalk), 0.0, sc.ROAD, 0.05)
-        h = rng.uniform(1.6, 2.2)
-        for s0, s1 in ((u, gate), (gate + 6.0, u + w)):
-            if s1 - s0 > 1.0:
-                x, y = side.at((s0 + s1) / 2, 0.3)
-                b.box(x, y, 0.0, s1 - s0, 0.06, h, side.yaw, sc.FENCE)
-        for _ in range(rng.integers(0, 3)):
-            kind = rng.choice(["truck", "other", "car"], p=[0.3, 0.15, 0.55])
-            b.vehicle(
-                rng,
-                *side.at(u + rng.uniform(4.0, w - 4.0), yard * rng.uniform(0.35, 0.65)),
-                side.yaw,
-                str(kind),
-            )
-        u += w + rng.uniform(4.0, 10.0)
-    return driveways
-
-
-def _park_block(b: _Builder, p: _Painter, rng, x0, y0, x1, y1, sides: list[_Side]) -> None:
-    """Trees (trunks and canopies), bushes, a perimeter fence with openings, paths."""
-    p.rect(x0, y0, x1, y1, sc.TERRAIN, 0.12)
-    cx = (x0 + x1) / 2
-    p.rect(cx - 1.2, y0, cx + 1.2, y1, sc.OTHER_GROUND if rng.random() < 0.5 else sc.SIDEWALK, 0.12)
-    n = int((x1 - x0) * (y1 - y0) / rng.uniform(70.0, 140.0))
-    pts = np.column_stack([rng.uniform(x0 + 3, x1 - 3, n), rng.uniform(y0 + 3, y1 - 3, n)])
-    keep: list[np.ndarray] = []
-    for q in pts:
-        if all(np.hypot(*(q - k)) > 6.0 for k in keep) and abs(q[0] - cx) > 3.0:
-            keep.append(q)
-            b.tree(rng, float(q[0]), float(q[1]), scale=rng.uniform(0.9, 1.3))
-    for _ in range(int(n * 0.4)):
-        b.bush(rng, float(rng.uniform(x0 + 1, x1 - 1)), float(rng.uniform(y0 + 1, y1 - 1)))
-    if rng.random() < 0.3:
-        h = rng.uniform(1.0, 1.8)
-        for s in sides:
-            u = 0.0
-            while u < s.length - 2.0:
-                seg = min(rng.uniform(12.0, 30.0), s.length - u)
-                x, y = s.at(u + seg / 2, 0.5)
-                b.box(x, y, 0.12, seg, 0.06, h, s.yaw, sc.FENCE)
-                u += seg + rng.uniform(3.0, 6.0)
-
-
 def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
     """Generate the town for `seed` (the same seed and config give the same town)."""
     cfg = cfg or TownConfig()
@@ -491,8 +126,8 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
     sy = [_street(rng, 1, float(y), cfg) for y in ys]
     lo = np.array([xs[0], ys[0]]) - cfg.margin_m
     hi = np.array([xs[-1], ys[-1]]) + cfg.margin_m
-    painter = _Painter(lo, hi, cfg.raster_resolution_m)
-    b = _Builder()
+    painter = Painter(lo, hi, cfg.raster_resolution_m)
+    b = Builder()
 
     nbx, nby = cfg.streets_x - 1, cfg.streets_y - 1
     styles = rng.choice(
@@ -516,26 +151,26 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
         brng = np.random.default_rng([int(templates[i, j]), 7])
         x0, x1 = xs[i] + sx[i].outer, xs[i + 1] - sx[i + 1].outer
         y0, y1 = ys[j] + sy[j].outer, ys[j + 1] - sy[j + 1].outer
-        sides = _block_sides(x0, y0, x1, y1, sx[i], sx[i + 1], sy[j], sy[j + 1])
+        sides = block_sides(x0, y0, x1, y1, sx[i], sx[i + 1], sy[j], sy[j + 1])
         style = BLOCK_STYLES[styles[i, j]]
         # block interiors: gardens, or paved courtyards and car parks
         paved = style == "industrial" or (style != "park" and brng.random() < 0.5)
         painter.rect(x0, y0, x1, y1, sc.PARKING if paved else sc.TERRAIN, 0.15)
         if style == "park":
-            _park_block(b, painter, brng, x0, y0, x1, y1, sides)
+            park_block(b, painter, brng, x0, y0, x1, y1, sides)
             drives: list[list[tuple]] = [[] for _ in sides]
         else:
             fill = {
-                "residential": _residential_side,
-                "commercial": _commercial_side,
-                "industrial": _industrial_side,
+                "residential": residential_side,
+                "commercial": commercial_side,
+                "industrial": industrial_side,
             }[style]
             drives = []
             for k, s in enumerate(sides):
                 depth_max = ((x1 - x0) if k % 2 else (y1 - y0)) / 2 - 1.0
                 if k % 2:  # east/west sides skip the corners taken by the south/north sides
                     cut = min(16.0, 0.3 * s.length)
-                    s = _Side(s.origin + s.along * cut, s.along, s.inward, s.length - 2 * cut, s.street)
+                    s = Side(s.origin + s.along * cut, s.along, s.inward, s.length - 2 * cut, s.street)
                 drives.append(fill(b, painter, brng, s, depth_max) if s.length > 12 else [])
                 sides[k] = s
             if style == "residential":  # back gardens
@@ -544,7 +179,7 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
                     b.tree(brng, float(brng.uniform(x0 + mx, x1 - mx)), float(brng.uniform(y0 + my, y1 - my)))
         for k, s in enumerate(sides):
             if s.length > 4.0:
-                _furnish_street_side(b, painter, brng, s, cfg, drives[k])
+                furnish_street_side(b, painter, brng, s, cfg, drives[k])
 
     # Sidewalks and verges of every street, then carriageways on top (they cut the sidewalks at
     # intersections), then the driveways painted before stay only where no road overwrote them.
