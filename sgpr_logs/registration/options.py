@@ -1,0 +1,71 @@
+"""Options of the verification clouds and their registration, in one frozen dataclass (the lead
+moves them into the config tree). Defaults measured on real KITTI HDL-64E scans, see
+benchmarks/bench_registration.py and tests/test_registration_real.py."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sgpr_logs.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class RegistrationOptions:
+    """Why each default:
+
+    - `voxel_m` 0.4: the grid a keyframe's points are averaged on; finer adds points, not accuracy.
+    - `max_points` 5000: a KITTI scan gives about 10,000 voxels at 0.4 m; over the cap the grid is
+      coarsened (about 0.7 m there) rather than thinned at random, because random thinning leaves
+      holes that read as missing overlap (self-overlap 0.76 at 3000 random points, 0.98 on a
+      coarser grid with 3900). GICP cost grows linearly with the points.
+    - `covariance_neighbors` 10: small_gicp's own default for its preprocessing.
+    - `max_correspondence_m` 1.0: pairs farther apart after each step are not matched; 1 m covers
+      the node RANSAC's error (about 0.5 m, 5 degrees) near the sensor, where GICP locks on first.
+    - `overlap_radius_m` 0.5: a point overlaps when the other cloud has a point this close after
+      alignment; about the grid spacing after coarsening, so that a scan against itself reads ~1.
+    - `max_iterations` 30, `rotation_eps_rad` 0.1 degree, `translation_eps_m` 1 mm: small_gicp's
+      convergence test (the step, not the cost); the real scans converge in 4-8 steps.
+    - `information_scale` 1.0: the information matrix is small_gicp's Hessian times this (see
+      `Registration.information`); to be calibrated on validation drives.
+    - `min_points` 50: fewer points cannot pin six degrees of freedom; such pairs are not tried.
+    - `num_threads` 1: small_gicp's OpenMP threads inside one registration; the pipeline forks
+      workers per shortlist already, so threads inside compete with them.
+    """
+
+    voxel_m: float = 0.4
+    max_points: int = 5000
+    covariance_neighbors: int = 10
+    max_correspondence_m: float = 1.0
+    overlap_radius_m: float = 0.5
+    max_iterations: int = 30
+    rotation_eps_rad: float = math.radians(0.1)
+    translation_eps_m: float = 1e-3
+    information_scale: float = 1.0
+    min_points: int = 50
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        positive = {
+            "voxel_m": self.voxel_m,
+            "max_correspondence_m": self.max_correspondence_m,
+            "overlap_radius_m": self.overlap_radius_m,
+            "rotation_eps_rad": self.rotation_eps_rad,
+            "translation_eps_m": self.translation_eps_m,
+            "information_scale": self.information_scale,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"registration option {name} must be a positive number, got {value}")
+        counts = {
+            "max_points": self.max_points,
+            "covariance_neighbors": self.covariance_neighbors,
+            "max_iterations": self.max_iterations,
+            "min_points": self.min_points,
+            "num_threads": self.num_threads,
+        }
+        for name, count in counts.items():
+            if count < 1:
+                raise ConfigError(f"registration option {name} must be at least 1, got {count}")
+        if self.covariance_neighbors < 5:
+            raise ConfigError("registration option covariance_neighbors must be at least 5 (small_gicp)")
