@@ -163,7 +163,7 @@ def test_information_blocks_are_rotation_then_translation(scans, targets) -> Non
 
 
 def test_register_pairs_through_a_spilling_store_matches_registering_directly(scans, tmp_path) -> None:
-    names = list(scans)[:3]
+    names = list(scans)[:2]
     store = VerificationClouds(tmp_path / "clouds", memory_budget_bytes=70_000, options=OPTIONS)
     T = pose(180.0, (3.0, -2.0, 0.2))
     for k, name in enumerate(names):

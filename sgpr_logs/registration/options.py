@@ -15,8 +15,8 @@ class RegistrationOptions:
     """Why each default:
 
     - `voxel_m` 0.4: the grid a keyframe's points are averaged on; finer adds points, not accuracy.
-    - `max_points` 5000: a KITTI scan gives about 10,000 voxels at 0.4 m; over the cap the grid is
-      coarsened (about 0.7 m there) rather than thinned at random, because random thinning leaves
+    - `max_points` 5000: a KITTI scan gives 10,000-14,500 voxels at 0.4 m; over the cap the grid is
+      coarsened (to 0.6-0.8 m there) rather than thinned at random, because random thinning leaves
       holes that read as missing overlap (self-overlap 0.76 at 3000 random points, 0.98 on a
       coarser grid with 3900). GICP cost grows linearly with the points.
     - `covariance_neighbors` 10: small_gicp's own default for its preprocessing.
@@ -24,8 +24,10 @@ class RegistrationOptions:
       the node RANSAC's error (about 0.5 m, 5 degrees) near the sensor, where GICP locks on first.
     - `overlap_radius_m` 0.5: a point overlaps when the other cloud has a point this close after
       alignment; about the grid spacing after coarsening, so that a scan against itself reads ~1.
-    - `max_iterations` 30, `rotation_eps_rad` 0.1 degree, `translation_eps_m` 1 mm: small_gicp's
-      convergence test (the step, not the cost); the real scans converge in 4-8 steps.
+    - `max_iterations` 20, `rotation_eps_rad` 0.1 degree, `translation_eps_m` 1 mm: small_gicp's
+      defaults; its convergence test is on the step, not the cost. From 0.5 m / 5 degrees off the
+      real scans converge in 4-9 steps, from 1 m / 10 degrees in at most 13; a wrong place runs to
+      the cap, so the cap is most of what a rejected hypothesis costs.
     - `information_scale` 1.0: the information matrix is small_gicp's Hessian times this (see
       `Registration.information`); to be calibrated on validation drives.
     - `min_points` 50: fewer points cannot pin six degrees of freedom; such pairs are not tried.
@@ -38,7 +40,7 @@ class RegistrationOptions:
     covariance_neighbors: int = 10
     max_correspondence_m: float = 1.0
     overlap_radius_m: float = 0.5
-    max_iterations: int = 30
+    max_iterations: int = 20
     rotation_eps_rad: float = math.radians(0.1)
     translation_eps_m: float = 1e-3
     information_scale: float = 1.0
