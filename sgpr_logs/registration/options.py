@@ -31,8 +31,10 @@ class RegistrationOptions:
     - `information_scale` 1.0: the information matrix is small_gicp's Hessian times this (see
       `Registration.information`); to be calibrated on validation drives.
     - `min_points` 50: fewer points cannot pin six degrees of freedom; such pairs are not tried.
-    - `num_threads` 1: small_gicp's OpenMP threads inside one registration; the pipeline forks
-      workers per shortlist already, so threads inside compete with them.
+    - `num_threads` 1: small_gicp's OpenMP threads inside one registration. One thread is
+      reproducible to the bit; with more, small_gicp sums the Hessian per thread under a guided
+      schedule, so poses differ run to run in the last digits (written CSVs would too). The
+      pipeline forks workers per shortlist already, so threads inside would compete with them.
     """
 
     voxel_m: float = 0.4
