@@ -30,7 +30,9 @@ class Registration:
 
     - `fitness`: share of source points whose nearest target point lies within
       `max_correspondence_m` after alignment; `rmse`: RMS distance (m) of those pairs (the
-      definitions Open3D's evaluate_registration uses).
+      definitions Open3D's evaluate_registration uses). Two grids of one surface never coincide,
+      so the rmse has a floor near a third of the grid spacing (0.19-0.30 m on KITTI scans at the
+      defaults, for a pose right to 2 cm): compare it between pairs, not with zero.
     - `overlap`: the smaller of `overlap_source` (share of source points with a target point
       within `overlap_radius_m`) and `overlap_target` (the same from the target side). The
       minimum, so that it does not depend on which keyframe is the source, and so that a small
