@@ -90,7 +90,7 @@ def test_known_transforms_are_recovered_on_every_real_scan(scans, targets, yaw: 
 
 
 def test_reverse_revisit_of_a_real_pair_matches_the_same_direction_result(scans, targets) -> None:
-    """Two real scans of different poses (KITTI frames 0 and 5, or SemanticKITTI 52 and 88), the
+    """Two real scans of different poses (KITTI seq 00 frames 0 and 5, 3.6 m apart), the
     second also with its sensor turned 180 degrees: both registrations find the same motion."""
     names = [n for n in ("kitti/000000", "kitti/000005") if n in scans]
     if len(names) < 2:
