@@ -28,7 +28,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sgpr_logs.errors import LabelError, SgprError
+from sgpr_logs.errors import SgprError
+from sgpr_logs.label_maps import scan_labels
 from sgpr_logs.records import PosedScan
 from sgpr_logs.semantic_graph import SemanticGraph
 from sgpr_logs.writers.atomic_files import write_text_atomic
@@ -186,7 +187,7 @@ class GraphFolder:
 def write_keyframe_graphs(
     scans: Iterable[PosedScan],
     folder: str | Path,
-    is_keyframe: Callable[[PosedScan], Any],
+    is_keyframe: Callable[[PosedScan], bool],
     graph_of: Callable[[Any, Any], SemanticGraph],
     fmt: GraphFormat = "authors",
     progress: Callable[[int], None] | None = None,
@@ -196,11 +197,11 @@ def write_keyframe_graphs(
 ) -> GraphFolder:
     """One graph file per keyframe of a posed-scan stream, plus `index.csv`; clouds are dropped.
 
-    `is_keyframe(ps)` decides (a `Keyframer`); its truthy result may carry `.index` (the keyframe
-    index), else keyframes are counted here. `graph_of(xyz, labels)` builds the graph. The index
-    is written last. `source` (the log) names errors. The folder is checked and staged before the
-    first scan (`results_dir.stage_results`: it must not hold `source` or `inputs`, nor files not
-    ours; OutputError naming `option`) and replaces the previous one whole at the end.
+    `is_keyframe(ps)` decides; keyframes are numbered in stream order. `graph_of(xyz, labels)`
+    builds the graph. The index is written last. `source` (the log) names errors. The folder is
+    checked and staged before the first scan (`results_dir.stage_results`: it must not hold
+    `source` or `inputs`, nor files not ours; OutputError naming `option`) and replaces the previous
+    one whole at the end.
     """
     from sgpr_logs.writers.results_dir import stage_results
 
@@ -215,22 +216,15 @@ def _write_graphs(scans, folder: Path, is_keyframe, graph_of, fmt, progress, sou
     n_scans = 0
     for ps in scans:
         n_scans += 1
-        kf = is_keyframe(ps)
-        if not kf:
+        if not is_keyframe(ps):
             continue
         scan = ps.scan
-        if scan.labels is None:
-            raise LabelError(
-                "the clouds carry no per-point labels; graphs need them",
-                path=source,
-                topic=scan.topic or None,
-                option="--label-field or --label-topic",
-            )
-        index = int(getattr(kf, "index", len(rows)))
-        graph = graph_of(scan.xyz, scan.labels).with_meta(stamp_ns=scan.stamp_ns, pose=ps.pose)
+        labels = scan_labels(scan, source)
+        index = len(rows)
+        graph = graph_of(scan.xyz, labels).with_meta(stamp_ns=scan.stamp_ns, pose=ps.pose)
         name = graph_file_name(index, scan.stamp_ns)
         write_graph(folder / name, graph, fmt)
-        rows.append((index, scan.stamp_ns, name, graph.num_nodes, int(getattr(kf, "scan_index", scan.index))))
+        rows.append((index, scan.stamp_ns, name, graph.num_nodes, int(scan.index)))
         if progress is not None:
             progress(len(rows))
     text = io.StringIO()

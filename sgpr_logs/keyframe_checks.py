@@ -20,12 +20,15 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sgpr_logs.errors import LabelError, PoseError, SgprError
 from sgpr_logs.transforms import angle_between_rad
+
+if TYPE_CHECKING:
+    from sgpr_logs.reader.topic_roles import TopicRoles
 
 log = logging.getLogger(__name__)
 
@@ -89,14 +92,13 @@ class Context:
     keyframe_options: dict[str, Any] = field(default_factory=dict)
 
 
-def pose_description(roles: Any) -> tuple[str, str]:
+def pose_description(roles: TopicRoles) -> tuple[str, str]:
     """(what gives the poses, the option that chooses it) from a log's topic roles."""
-    source = getattr(roles, "pose_source", None)
-    if source == "topic" and getattr(roles, "pose_topic", None):
+    if roles.pose_source == "topic" and roles.pose_topic:
         return roles.pose_topic, "--pose-topic"
-    if source == "tf":
-        return f"TF ({', '.join(getattr(roles, 'tf_topics', ()) or ('/tf',))})", "--pose-topic"
-    if source == "file" and getattr(roles, "pose_file", None):
+    if roles.pose_source == "tf":
+        return f"TF ({', '.join(roles.tf_topics or ('/tf',))})", "--pose-topic"
+    if roles.pose_source == "file" and roles.pose_file:
         return f"the pose file {roles.pose_file}", "--pose-file"
     return "the pose source", "--pose-topic or --pose-file"
 

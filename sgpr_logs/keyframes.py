@@ -134,6 +134,20 @@ class Keyframer:
                 yield kf, ps
 
 
+class KeyframeFilter:
+    """A `Keyframer` as the `keep(stamp_ns, pose, index)` that `sync.posed_scans` asks before it
+    decodes a cloud, with `retract` for a kept cloud that turns out empty."""
+
+    def __init__(self, keyframer: Keyframer) -> None:
+        self.keyframer = keyframer
+
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int, /) -> bool:
+        return self.keyframer.accept(stamp_ns, pose, index) is not None
+
+    def retract(self) -> None:
+        self.keyframer.retract()
+
+
 def select_keyframes(
     stamps_ns: Iterable[int], poses: Iterable[np.ndarray], config: KeyframeConfig | None = None
 ) -> list[Keyframe]:

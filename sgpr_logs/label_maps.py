@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from sgpr_logs.errors import ConfigError, LabelError
+from sgpr_logs.records import Scan
 
 NODE_CLASS_NAMES: tuple[str, ...] = (
     "car",
@@ -287,3 +288,16 @@ def _from_document(data: Any, path: Path) -> LabelMap:
         raise ConfigError("'instances' must be true or false", path=path, option=LABEL_MAP_OPTION)
     name = str(data.get("name", path.stem))
     return LabelMap.from_mapping(nodes, ground, name=name, instances=instances)
+
+
+def scan_labels(scan: Scan, path: str | Path | None, topic: str | None = None) -> np.ndarray:
+    """The scan's raw per-point labels; a LabelError naming the log and the cloud topic (`topic`
+    when the scan names none) if its clouds carry none."""
+    if scan.labels is None:
+        raise LabelError(
+            "the clouds carry no per-point labels",
+            path=path,
+            topic=scan.topic or topic,
+            option="--label-field or --label-topic",
+        )
+    return scan.labels

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -55,3 +56,20 @@ class PosedScan:
     pose: np.ndarray  # (4, 4) float64, fixed <- sensor
     gt_pose: np.ndarray | None = None  # (4, 4) ground truth, when given
     extras: dict = field(default_factory=dict)
+
+
+class NodeGraph(Protocol):
+    """What the model, the geometric check and the writers read of a scan's graph: its nodes'
+    classes, centroids (sensor frame) and point counts, the ground height under the sensor and the
+    rotation into the gravity-aligned frame (`SemanticGraph` and `CachedGraph` have them)."""
+
+    @property
+    def classes(self) -> np.ndarray: ...
+    @property
+    def centroids(self) -> np.ndarray: ...
+    @property
+    def point_counts(self) -> np.ndarray: ...
+    @property
+    def ground_height(self) -> float: ...
+    @property
+    def gravity_rotation(self) -> np.ndarray: ...

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from reader_log_fixtures import TFM, Msg, odom_msg, sim_messages, tf_msg, write_log, xyz_label_cloud
-from test_pipeline import FakeGraph, FakeModel, _route, fake_posed_scans, fake_stages
+from test_pipeline import FakeGraph, FakeGraphBuilder, FakeModel, _route, fake_posed_scans, fake_stages
 
 from sgpr_logs import keyframe_checks as checks
 from sgpr_logs.errors import CloudError, LabelError, PoseError
@@ -157,7 +157,7 @@ def _stages_with_empty(every: int | None = None, first: int = 0, poses=None):
     unmasked they would all match each other with score 1."""
     stages = fake_stages(poses)
 
-    def posed(log, keep=None):
+    def posed(log, keep):
         for ps in fake_posed_scans(log, keep):
             i = ps.scan.index
             if (every and i % every == 0) or i < first:
@@ -165,26 +165,28 @@ def _stages_with_empty(every: int | None = None, first: int = 0, poses=None):
                 ps = dataclasses.replace(ps, scan=dataclasses.replace(ps.scan, labels=labels))
             yield ps
 
-    real_builder = stages.build_graph
+    return dataclasses.replace(
+        stages, posed_scans=posed, build_graph=lambda cfg: EmptyAwareBuilder(), load_model=lambda cfg: Model()
+    )
 
-    def builder(cfg):
-        build = real_builder(cfg)
 
-        def graph(xyz, labels):
-            if len(labels) and (labels == EMPTY).all():
-                z = np.zeros(0, np.int64)
-                return FakeGraph(z, np.zeros((0, 3), np.float32), z, z)
-            return build(xyz, labels)
+class EmptyAwareBuilder(FakeGraphBuilder):
+    """The fake builder, with an empty graph for a cloud of 0xFFFFFFFF labels."""
 
-        return graph
+    def __call__(self, xyz, labels, /) -> FakeGraph:
+        if len(labels) and (labels == EMPTY).all():
+            z = np.zeros(0, np.int64)
+            return FakeGraph(z, np.zeros((0, 3), np.float32), z, z)
+        return super().__call__(xyz, labels)
 
-    class Model(FakeModel):
-        def embed_graphs(self, graphs):
-            e = super().embed_graphs(graphs)
-            e[[len(g.classes) == 0 for g in graphs]] = 1.0 / np.sqrt(e.shape[1])
-            return e
 
-    return dataclasses.replace(stages, posed_scans=posed, build_graph=builder, load_model=lambda cfg: Model())
+class Model(FakeModel):
+    """The fake model, with one embedding for every empty graph."""
+
+    def embed_graphs(self, graphs, batch=64):
+        e = super().embed_graphs(graphs, batch)
+        e[[len(g.classes) == 0 for g in graphs]] = 1.0 / np.sqrt(e.shape[1])
+        return e
 
 
 def test_empty_graphs_are_never_candidates_and_warned(tmp_path, caplog, monkeypatch):
@@ -239,7 +241,7 @@ def test_partial_ground_truth_says_so_instead_of_no_ground_truth(tmp_path):
     log.write_bytes(b"fake")
     stages = fake_stages()
 
-    def posed(the_log, keep=None):
+    def posed(the_log, keep):
         for ps in fake_posed_scans(the_log, keep):
             yield ps if ps.scan.index < 100 else dataclasses.replace(ps, gt_pose=None)
 

@@ -1,5 +1,6 @@
-"""The detect pipeline end to end on a small synthetic world, with fakes for the reader, keyframer,
-graph builder and model (the real ones are exercised in test_pipeline_e2e.py)."""
+"""The detect pipeline end to end on a small synthetic world, with fakes for the reader, graph
+builder and model that satisfy the protocols of `pipeline.stages` (the real ones are exercised in
+test_pipeline_e2e.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,10 @@ from close_outputs import assert_csv_close, assert_g2o_close, assert_results_clo
 
 from sgpr_logs.config import DetectConfig
 from sgpr_logs.errors import LabelError, PoseError
+from sgpr_logs.keyframes import KeyframeConfig, KeyframeFilter, Keyframer
 from sgpr_logs.pipeline import Stages, detect, evaluate_results, run_detection
+from sgpr_logs.reader.containers import TopicInfo
+from sgpr_logs.reader.topic_roles import TopicRoles
 from sgpr_logs.records import PosedScan, Scan
 
 N_LANDMARKS = 120
@@ -56,8 +60,22 @@ def _route(n_scans: int, laps: float, stand_still: int = 0) -> np.ndarray:
     return T
 
 
+FAKE_ROLES = TopicRoles(
+    cloud_topic="/points",
+    label_topic=None,
+    label_field="label",
+    pose_source="topic",
+    pose_topic="/odom",
+    tf_topics=(),
+    gt_source="topic",
+    gt_topic="/ground_truth/odom",
+)
+
+
 @dataclass
 class FakeLog:
+    """A `stages.ScanLog`: the roles and index of a log of `len(poses)` clouds on /points."""
+
     path: Path
     poses: np.ndarray
     rate_hz: float = 4.0
@@ -65,12 +83,16 @@ class FakeLog:
     with_poses: bool = True
     closed: bool = False
     seed: int = 0
+    roles: TopicRoles = FAKE_ROLES
+
+    def topics(self) -> dict[str, TopicInfo]:
+        return {"/points": TopicInfo("/points", "sensor_msgs/msg/PointCloud2", len(self.poses))}
 
     def close(self) -> None:
         self.closed = True
 
 
-def fake_posed_scans(log: FakeLog, keep=None):
+def fake_posed_scans(log: FakeLog, keep):
     if not log.with_poses:
         return
     classes, lm = _world()
@@ -81,7 +103,7 @@ def fake_posed_scans(log: FakeLog, keep=None):
         pts = np.repeat(local[vis], 20, axis=0) + rng.normal(0, 0.05, (20 * len(vis), 3))
         labels = (np.repeat(classes[vis], 20) | (np.repeat(vis + 1, 20) << 16)).astype(np.uint32)
         stamp = 1_000_000_000 + int(i * 1e9 / log.rate_hz)
-        if keep is not None and not keep(stamp, T, i):
+        if not keep(stamp, T, i):
             continue
         scan = Scan(
             stamp_ns=stamp,
@@ -104,8 +126,11 @@ class FakeGraph:
     ground_height: float = float("nan")
 
 
-def fake_build_graph(cfg):
-    def build(xyz, labels):
+@dataclass(frozen=True)
+class FakeGraphBuilder:
+    """A `stages.GraphBuilder`: one node per instance id (picklable, for the graph workers)."""
+
+    def __call__(self, xyz, labels, /) -> FakeGraph:
         inst = (labels >> 16).astype(np.int64)
         ids, inv = np.unique(inst, return_inverse=True)
         cent = np.zeros((len(ids), 3))
@@ -116,15 +141,23 @@ def fake_build_graph(cfg):
         cls[inv] = labels & 0xFFFF
         return FakeGraph(cls, cent.astype(np.float32), ids, counts)
 
-    return build
+
+def fake_build_graph(cfg) -> FakeGraphBuilder:
+    return FakeGraphBuilder()
+
+
+def keep_every_scan(cfg) -> KeyframeFilter:
+    """The real keyframe filter with every spacing criterion off: each scan is a keyframe."""
+    return KeyframeFilter(Keyframer(KeyframeConfig(distance_m=None)))
 
 
 class FakeModel:
-    """Embedding: which landmarks are seen, weighted by their nearness; score: cosine similarity."""
+    """A `stages.PlaceModel`. Embedding: which landmarks are seen, weighted by their nearness;
+    score: cosine similarity."""
 
     source = "fake"
 
-    def embed_graphs(self, graphs):
+    def embed_graphs(self, graphs, batch=64):
         e = np.zeros((len(graphs), N_LANDMARKS), dtype=np.float32)
         for i, g in enumerate(graphs):
             r = np.linalg.norm(np.asarray(g.centroids)[:, :2], axis=1)
@@ -140,7 +173,7 @@ def fake_stages(poses=None, **log_kwargs) -> Stages:
     return Stages(
         open_log=lambda path, read: FakeLog(Path(path), poses, **log_kwargs),
         posed_scans=fake_posed_scans,
-        keyframer=lambda cfg: lambda stamp_ns, pose, index: True,
+        keyframer=keep_every_scan,
         build_graph=fake_build_graph,
         load_model=lambda cfg: FakeModel(),
     )

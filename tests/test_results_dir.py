@@ -194,7 +194,7 @@ def test_rerun_replaces_the_whole_folder(log_path: Path, tmp_path: Path) -> None
     assert (out / "evaluation" / "summary.json").is_file()
     (out / ".loop_candidates.csv.a1b2c3d4.tmp").write_text("left by an older sgpr-logs")
 
-    def without_gt(log, keep=None):
+    def without_gt(log, keep):
         for ps in fake_posed_scans(log, keep):
             yield dataclasses.replace(ps, gt_pose=None)
 

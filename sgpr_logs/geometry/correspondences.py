@@ -9,15 +9,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from sgpr_logs.records import NodeGraph
 
-def gravity(graph: Any) -> np.ndarray:
-    """The graph's rotation into its gravity-aligned frame (identity when it has none)."""
-    g = getattr(graph, "gravity_rotation", None)
-    return np.eye(3) if g is None else np.asarray(g, dtype=np.float64)
+
+def gravity(graph: NodeGraph) -> np.ndarray:
+    """The graph's rotation into its gravity-aligned frame."""
+    return np.asarray(graph.gravity_rotation, dtype=np.float64)
 
 
 def exclusive_cumsum(n: np.ndarray) -> np.ndarray:
@@ -74,7 +74,7 @@ class Batch:
     corr_base: np.ndarray  # (P,) first correspondence of each pair
 
     @staticmethod
-    def build(query_graph: Any, match_graphs: Sequence[Any]) -> Batch:
+    def build(query_graph: NodeGraph, match_graphs: Sequence[NodeGraph]) -> Batch:
         cq = np.asarray(query_graph.classes, dtype=np.int64).reshape(-1)
         xq = np.asarray(query_graph.centroids, dtype=np.float64).reshape(-1, 3) @ gravity(query_graph).T
         cms = [np.asarray(g.classes, dtype=np.int64).reshape(-1) for g in match_graphs]

@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
 from sgpr_logs.errors import ModelError
 from sgpr_logs.model.network import MAX_NODES, NUM_CLASSES
+from sgpr_logs.records import NodeGraph
 
 Coordinates = Literal["raw", "gravity"]
 COORDINATE_MODES: tuple[str, ...] = ("raw", "gravity")
@@ -28,24 +29,23 @@ COORDINATE_MODES: tuple[str, ...] = ("raw", "gravity")
 log = logging.getLogger(__name__)
 
 
-def node_coordinates(graph: Any, coordinates: Coordinates) -> np.ndarray:
+def node_coordinates(graph: NodeGraph, coordinates: Coordinates) -> np.ndarray:
     """(K, 3) float32 node positions in the chosen coordinate mode."""
     centroids = np.asarray(graph.centroids, dtype=np.float64).reshape(-1, 3)
     if coordinates == "raw":
         return centroids.astype(np.float32)
     if coordinates != "gravity":
         raise ModelError(f"unknown coordinate mode {coordinates!r}; expected one of {COORDINATE_MODES}")
-    rotation = getattr(graph, "gravity_rotation", None)
-    rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    rotation = np.asarray(graph.gravity_rotation, dtype=np.float64)
     aligned = centroids @ rotation.T
-    ground = float(getattr(graph, "ground_height", float("nan")))
+    ground = float(graph.ground_height)
     if np.isfinite(ground):
         # The ground point under the sensor, (0, 0, ground) in the sensor frame, in the aligned frame.
         aligned[:, 2] -= rotation[2, 2] * ground
     return aligned.astype(np.float32)
 
 
-def select_nodes(graph: Any, max_nodes: int = MAX_NODES) -> np.ndarray:
+def select_nodes(graph: NodeGraph, max_nodes: int = MAX_NODES) -> np.ndarray:
     """Indices of the nodes fed to the network: all of them, or the `max_nodes` largest.
 
     The authors subsample at random past 100 nodes; keeping the nodes with most points (stable
@@ -54,13 +54,13 @@ def select_nodes(graph: Any, max_nodes: int = MAX_NODES) -> np.ndarray:
     k = len(graph.classes)
     if k <= max_nodes:
         return np.arange(k)
-    counts = np.asarray(getattr(graph, "point_counts", np.zeros(k)), dtype=np.int64)
+    counts = np.asarray(graph.point_counts, dtype=np.int64)
     keep = np.argsort(-counts, kind="stable")[:max_nodes]
     return np.sort(keep)
 
 
 def graph_arrays(
-    graph: Any, coordinates: Coordinates = "raw", max_nodes: int = MAX_NODES
+    graph: NodeGraph, coordinates: Coordinates = "raw", max_nodes: int = MAX_NODES
 ) -> tuple[np.ndarray, np.ndarray]:
     """One graph -> (max_nodes, 3) float32 positions and (max_nodes, 12) float32 one-hot."""
     classes = np.asarray(graph.classes, dtype=np.int64).reshape(-1)
@@ -80,7 +80,7 @@ def graph_arrays(
 
 
 def batch_arrays(
-    graphs: Sequence[Any], coordinates: Coordinates = "raw", max_nodes: int = MAX_NODES
+    graphs: Sequence[NodeGraph], coordinates: Coordinates = "raw", max_nodes: int = MAX_NODES
 ) -> tuple[np.ndarray, np.ndarray]:
     """Graphs -> (B, max_nodes, 3) positions and (B, max_nodes, 12) one-hot."""
     xyz = np.zeros((len(graphs), max_nodes, 3), dtype=np.float32)

@@ -116,21 +116,17 @@ def keyframe_set_from_log(
     """Stream a log once: keyframes (pose-driven, as `detect` picks them), their graphs and
     ground-truth positions. Training needs ground truth; a log without it is a `PoseError`."""
     from sgpr_logs.errors import PoseError
-    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+    from sgpr_logs.keyframes import KeyframeConfig, KeyframeFilter, Keyframer
     from sgpr_logs.reader import ReadOptions, open_log
     from sgpr_logs.semantic_graph import build_graph
     from sgpr_logs.sync import posed_scans
 
     path = Path(path)
     the_log = open_log(path, ReadOptions(**(read or {})))
-    keyframer = Keyframer(KeyframeConfig(distance_m=keyframe_distance_m))
+    # Keyframing before decoding: the clouds between keyframes are never decoded.
+    keep = KeyframeFilter(Keyframer(KeyframeConfig(distance_m=keyframe_distance_m)))
     stamps, positions, graphs = [], [], []
     try:
-        # Keyframing before decoding: the clouds between keyframes are never decoded.
-        def keep(stamp_ns: int, pose: np.ndarray, index: int) -> bool:
-            return keyframer.accept(stamp_ns, pose, index) is not None
-
-        keep.retract = keyframer.retract  # type: ignore[attr-defined]  # a kept cloud that decodes empty
         for ps in posed_scans(the_log, keep):
             if ps.gt_pose is None:
                 raise PoseError(
@@ -142,9 +138,7 @@ def keyframe_set_from_log(
             if on_keyframe is not None:
                 on_keyframe(len(graphs))
     finally:
-        close = getattr(the_log, "close", None)
-        if close is not None:
-            close()
+        the_log.close()
     return KeyframeSet(
         path.stem, np.asarray(stamps, dtype=np.int64), np.asarray(positions).reshape(-1, 3), graphs
     )

@@ -3,39 +3,39 @@ per keyframe (`Keyframes`), then check what the log gave (`keyframe_checks`)."""
 
 from __future__ import annotations
 
-import inspect
 import time
 from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from sgpr_logs import keyframe_checks as checks
 from sgpr_logs.config import DetectConfig
-from sgpr_logs.errors import LabelError, PoseError
+from sgpr_logs.errors import PoseError
+from sgpr_logs.label_maps import scan_labels
 from sgpr_logs.pipeline import workers
 from sgpr_logs.pipeline.keyframes import Keyframes
-from sgpr_logs.pipeline.stages import EMBED_BATCH, Progress, Stages, Timer
+from sgpr_logs.pipeline.stages import EMBED_BATCH, PlaceModel, Progress, ScanLog, Stages, Timer
+from sgpr_logs.reader.topic_roles import TopicRoles
+from sgpr_logs.records import NodeGraph, PosedScan
 
 
 def collect_keyframes(
-    path: Path, cfg: DetectConfig, stages: Stages, model, timer: Timer, progress: Progress
+    path: Path, cfg: DetectConfig, stages: Stages, model: PlaceModel, timer: Timer, progress: Progress
 ) -> tuple[Keyframes, str, str]:
     """(keyframes, fixed frame, cloud topic) of the log at `path`."""
     with timer("read"):
         the_log = stages.open_log(path, cfg.read)
-    cloud_topic = _role(the_log, "cloud_topic") or "the cloud topic"
+    roles = the_log.roles
+    cloud_topic = roles.cloud_topic
     collector = KeyframeCollector(cfg, stages, model, timer, progress)
     try:
         progress.start("read", _scan_count(the_log))
         fixed_frame = collector.stream(the_log, path, cloud_topic)
     finally:
         progress.finish("read")
-        close = getattr(the_log, "close", None)
-        if close is not None:
-            close()
+        the_log.close()
     if collector.n_scans == 0:
         raise PoseError(
             "no scan could be given a pose",
@@ -44,7 +44,6 @@ def collect_keyframes(
             option="--pose-topic or --pose-file",
         )
     kfs = collector.kfs
-    roles = _role_object(the_log)
     pose_source, pose_option = checks.pose_description(roles)
     ctx = checks.Context(
         path,
@@ -75,7 +74,9 @@ class KeyframeCollector:
     are taken in keyframe order, and at most `INFLIGHT_PER_WORKER * workers` clouds wait at a time.
     """
 
-    def __init__(self, cfg: DetectConfig, stages: Stages, model, timer: Timer, progress: Progress) -> None:
+    def __init__(
+        self, cfg: DetectConfig, stages: Stages, model: PlaceModel, timer: Timer, progress: Progress
+    ) -> None:
         self.cfg, self.stages, self.model, self.timer, self.progress = cfg, stages, model, timer, progress
         self.kfs = Keyframes()
         self.motion = checks.Motion()
@@ -83,12 +84,9 @@ class KeyframeCollector:
         self.n_scans = 0
         self.is_kf = stages.keyframer(cfg)
         self.graph_of = stages.build_graph(cfg)
-        self.pending: list[Any] = []  # graphs not embedded yet
+        self.pending: list[NodeGraph] = []  # graphs not embedded yet
         self.inflight: deque = deque()  # (record, graph job) in keyframe order
         self.pool: workers.GraphPool | None = None
-        # One network batch per flush: larger batches embed about twice as fast as the default 64.
-        params = inspect.signature(model.embed_graphs).parameters
-        self.batch_kw = {"batch": EMBED_BATCH} if "batch" in params else {}
 
     def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool:
         """Asked for every placed scan, before its points are decoded: is it a keyframe?"""
@@ -102,11 +100,9 @@ class KeyframeCollector:
 
     def retract(self) -> None:
         """The last kept scan's cloud turned out empty: it is no keyframe after all."""
-        retract = getattr(self.is_kf, "retract", None)
-        if retract is not None:
-            retract()
+        self.is_kf.retract()
 
-    def stream(self, the_log, path: Path, cloud_topic: str) -> str:
+    def stream(self, the_log: ScanLog, path: Path, cloud_topic: str) -> str:
         """Read every scan, keep the keyframes; the log's fixed frame."""
         fixed_frame = "map"
         self.pool = pool = workers.GraphPool(self.graph_of, self.cfg.workers)
@@ -119,26 +115,20 @@ class KeyframeCollector:
                 if ps is None:
                     break
                 if not self.kfs.stamps_ns and not self.inflight:
-                    fixed_frame = str(ps.extras.get("fixed_frame") or _role(the_log, "fixed_frame") or "map")
+                    fixed_frame = str(ps.extras.get("fixed_frame") or "map")
                 scan = ps.scan
                 self.kfs.gt_source = ps.extras.get("ground_truth", self.kfs.gt_source)
-                if scan.labels is None:
-                    raise LabelError(
-                        "the clouds carry no per-point labels",
-                        path=path,
-                        topic=scan.topic or cloud_topic,
-                        option="--label-field or --label-topic",
-                    )
+                labels = scan_labels(scan, path, cloud_topic)
                 record = (
                     int(scan.stamp_ns),
                     int(scan.index),
                     np.asarray(ps.pose, dtype=np.float64),
                     None if ps.gt_pose is None else np.asarray(ps.gt_pose, dtype=np.float64),
                     int(scan.num_points),
-                    checks.label_sample(scan.labels),
+                    checks.label_sample(labels),
                 )
-                self.inflight.append((record, pool.submit(scan.xyz, scan.labels)))
-                del ps, scan  # the cloud lives on only in the graph builder's queue
+                self.inflight.append((record, pool.submit(scan.xyz, labels)))
+                del ps, scan, labels  # the cloud lives on only in the graph builder's queue
                 self._take(max_inflight)
             self._take(0)
             self._flush()
@@ -169,12 +159,13 @@ class KeyframeCollector:
     def _flush(self) -> None:
         if self.pending:
             with self.timer("embed"):
-                E = self.model.embed_graphs(self.pending, **self.batch_kw)
+                # One network batch per flush: larger batches embed about twice as fast as 64.
+                E = self.model.embed_graphs(self.pending, batch=EMBED_BATCH)
                 self.kfs.embeddings.append(np.asarray(E, dtype=np.float32))
             self.pending.clear()
 
 
-def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
+def _named_pose_errors(scans: Iterator[PosedScan], path: Path, cloud_topic: str) -> Iterator[PosedScan]:
     """Pose errors name the cloud topic whose scans could not be placed, when they name no topic."""
     try:
         yield from scans
@@ -192,33 +183,17 @@ def _named_pose_errors(scans, path: Path, cloud_topic: str) -> Iterator[Any]:
         ) from None
 
 
-def _scan_count(the_log) -> int | None:
-    try:
-        topics = the_log.topics()
-        return int(topics[the_log.roles.cloud_topic].count)
-    except Exception:  # a fake or an unindexed log: no total, the bar just counts
-        return None
+def _scan_count(the_log: ScanLog) -> int | None:
+    """The cloud topic's message count from the log's index; None where the index counts nothing
+    (an MCAP summary without per-channel counts): the bar then just counts."""
+    info = the_log.topics().get(the_log.roles.cloud_topic)
+    return info.count if info is not None and info.count > 0 else None
 
 
-def _role_object(the_log):
-    try:
-        return the_log.roles
-    except Exception:  # a fake log, or roles that failed: the messages then stay generic
-        return None
-
-
-def _gt_description(roles) -> str | None:
+def _gt_description(roles: TopicRoles) -> str | None:
     """The ground truth the log's roles name ("/gt/odom", "the file gt.txt"), None for none."""
-    source = getattr(roles, "gt_source", None)
-    if source == "topic":
-        return getattr(roles, "gt_topic", None) or "the ground-truth topic"
-    if source == "file":
-        return f"the file {getattr(roles, 'gt_file', '')}"
+    if roles.gt_source == "topic":
+        return roles.gt_topic or "the ground-truth topic"
+    if roles.gt_source == "file":
+        return f"the file {roles.gt_file}"
     return None
-
-
-def _role(the_log, name: str) -> str | None:
-    try:
-        return getattr(the_log.roles, name, None)
-    except Exception:
-        return None

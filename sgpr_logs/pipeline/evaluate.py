@@ -13,7 +13,7 @@ from sgpr_logs.detector import Matches, travelled_distance
 from sgpr_logs.errors import ConfigError, PoseError, SgprError
 from sgpr_logs.pipeline.outputs import pose_matrices
 from sgpr_logs.pipeline.retrieval import search
-from sgpr_logs.pipeline.stages import _real_load_model
+from sgpr_logs.pipeline.stages import PlaceModel, load_model
 
 
 def pair_accumulator(gt: np.ndarray | None, stamps: np.ndarray, cfg: DetectConfig):
@@ -74,7 +74,7 @@ def no_evaluation_reason(gt_source: str | None, n_gt: int, n: int) -> str:
 def evaluate_results(
     results_dir: str | Path,
     gt_file: str | Path | None = None,
-    model=None,
+    model: PlaceModel | None = None,
     write: bool = True,
     *,
     gt_frame: str | None = None,
@@ -122,7 +122,7 @@ def evaluate_results(
     stamps = keyframes["stamp_ns"].to_numpy(np.int64)
     travelled = travelled_distance(keyframes[["x", "y", "z"]].to_numpy(float))
     if model is None:
-        model = _real_load_model(cfg)
+        model = load_model(cfg)
     pairs = pair_accumulator(gt, stamps, cfg)
     usable = keyframes["nodes"].to_numpy() > 0 if "nodes" in keyframes.columns else None
     matches = search(model, E, stamps, travelled, cfg, pairs, usable=usable)  # as detect searched

@@ -6,17 +6,20 @@ from __future__ import annotations
 import json
 import platform
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
-from sgpr_logs.config import DetectConfig
+from sgpr_logs.config import dump_config
 from sgpr_logs.detector import STATUS_ACCEPTED
 from sgpr_logs.errors import ConfigError, printable
 from sgpr_logs.pipeline.keyframes import Keyframes
 from sgpr_logs.transforms import poses_from, poses_to_tq, relative_pose
 from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, KEYFRAME_COLUMNS
+
+if TYPE_CHECKING:
+    from sgpr_logs.pipeline.run import Run
 
 
 def default_output_dir(path: Path) -> Path:
@@ -120,37 +123,25 @@ def versions() -> dict[str, str]:
     return out
 
 
-def write_outputs(
-    out_dir: Path,  # the staged folder
-    cfg: DetectConfig,
-    candidates: pd.DataFrame,
-    keyframes: pd.DataFrame,
-    kfs: Keyframes,
-    E: np.ndarray,
-    poses: np.ndarray,
-    stamps: np.ndarray,
-    fixed_frame: str,
-    evaluation: dict | None,
-    input_mcap: Path | None,
-    path: Path,
-    model,
-    config_text: str,
-) -> list[Path]:
+def write_outputs(out_dir: Path, run: Run) -> list[Path]:
+    """The files of a results folder from a finished run, into `out_dir` (the staged folder)."""
     from sgpr_logs.writers.atomic_files import atomic_write
     from sgpr_logs.writers.csv_tables import write_candidates, write_keyframes
     from sgpr_logs.writers.g2o import write_g2o
     from sgpr_logs.writers.trajectory import write_keyframe_trajectories
 
+    cfg, candidates, poses, fixed_frame = run.cfg, run.candidates, run.poses, run.fixed_frame
+    config_text = dump_config(cfg)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
     with atomic_write(out_dir / "config.yaml", "w") as f:
         f.write(config_text)
     files.append(out_dir / "config.yaml")
     files.append(write_candidates(out_dir / "loop_candidates.csv", candidates))
-    files.append(write_keyframes(out_dir / "keyframes.csv", keyframes))
-    files += write_keyframe_trajectories(out_dir, keyframes)  # keyframes.tum, keyframes_gt.tum
+    files.append(write_keyframes(out_dir / "keyframes.csv", run.keyframes))
+    files += write_keyframe_trajectories(out_dir, run.keyframes)  # keyframes.tum, keyframes_gt.tum
     with atomic_write(out_dir / "embeddings.npy", "wb") as f:
-        np.save(f, E, allow_pickle=False)
+        np.save(f, run.E, allow_pickle=False)
     files.append(out_dir / "embeddings.npy")
     acc = candidates[candidates["accepted"]]
     loops = []
@@ -163,31 +154,32 @@ def write_outputs(
             T = relative_pose(poses[q], poses[m])
         loops.append((int(q), int(m), T))
     files.append(write_g2o(out_dir / "posegraph.g2o", poses, loops))
-    if cfg.write_mcap or input_mcap is not None:
+    if cfg.write_mcap or run.input_mcap is not None:
         from sgpr_logs.writers.mcap_channels import write_loops_mcap
 
+        assert run.model is not None  # loaded by the first stage
         metadata = {
             "config": config_text,
             "versions": json.dumps(versions(), sort_keys=True),
-            "input": printable(path),
-            "model": str(getattr(model, "source", "") or cfg.weights or "default"),
+            "input": printable(run.path),
+            "model": str(run.model.source or cfg.weights or "default"),
             "frame_id": fixed_frame,
         }
         common: dict[str, Any] = dict(
             frame_id=fixed_frame,
-            stamps_ns=stamps,
+            stamps_ns=run.stamps,
             poses=poses,
-            graphs=kfs.graphs,
+            graphs=run.kfs.graphs,
             candidates=candidates,
             metadata=metadata,
-            summary=evaluation,
+            summary=run.evaluation,
         )
         if cfg.write_mcap:
             files.append(write_loops_mcap(out_dir / "loops.mcap", **common))
-        if input_mcap is not None:
+        if run.input_mcap is not None:
             files.append(
                 write_loops_mcap(
-                    out_dir / f"{input_mcap.stem}.with_loops.mcap", input_mcap=input_mcap, **common
+                    out_dir / f"{run.input_mcap.stem}.with_loops.mcap", input_mcap=run.input_mcap, **common
                 )
             )
     return files

@@ -8,7 +8,7 @@ import numpy as np
 
 from sgpr_logs.config import DetectConfig
 from sgpr_logs.detector import Matches, eligible_mask, iter_blocks, merge_top_k, top_k_block
-from sgpr_logs.pipeline.stages import NoProgress, Progress
+from sgpr_logs.pipeline.stages import NoProgress, PlaceModel, Progress
 
 COL_BLOCK = 2048  # database columns per scored block: memory per block stays fixed as drives grow
 
@@ -20,25 +20,29 @@ def shortlist_size(cfg: DetectConfig) -> int:
 
 
 def score_blocks(
-    model, embeddings: np.ndarray, stamps_ns: np.ndarray, min_gap_s: float, block: int, order: str | None
+    model: PlaceModel,
+    embeddings: np.ndarray,
+    stamps_ns: np.ndarray,
+    min_gap_s: float,
+    block: int,
+    order: str | None,
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(rows, cols, S) per block of queries against the earlier keyframes at least `min_gap_s` older,
     in column chunks of COL_BLOCK (rows ascending, then columns)."""
     n = len(embeddings)
     stamps = np.asarray(stamps_ns, dtype=np.int64)
-    kwargs = {} if order is None else {"order": order}
     for q0, q1 in iter_blocks(n, block):
         c1 = int(np.searchsorted(stamps, stamps[q1 - 1] - int(min_gap_s * 1e9), side="right"))
         c1 = min(c1, q1)
         rows = np.arange(q0, q1)
         for c0 in range(0, c1, COL_BLOCK):
             c_end = min(c1, c0 + COL_BLOCK)
-            S = model.score_matrix(embeddings[q0:q1], embeddings[c0:c_end], **kwargs)
+            S = model.score_matrix(embeddings[q0:q1], embeddings[c0:c_end], order=order)
             yield rows, np.arange(c0, c_end), np.asarray(S, dtype=np.float32)
 
 
 def search(
-    model,
+    model: PlaceModel,
     E: np.ndarray,
     stamps: np.ndarray,
     travelled: np.ndarray,

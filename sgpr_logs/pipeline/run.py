@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sgpr_logs.config import DetectConfig, dump_config, resolve_config
+from sgpr_logs.config import DetectConfig, resolve_config
 from sgpr_logs.detector import Matches, travelled_distance
 from sgpr_logs.errors import SgprError, printable
 from sgpr_logs.pipeline.collect import collect_keyframes
@@ -25,7 +25,7 @@ from sgpr_logs.pipeline.outputs import (
     write_outputs,
 )
 from sgpr_logs.pipeline.retrieval import search, shortlist_size
-from sgpr_logs.pipeline.stages import NoProgress, Progress, Stages, Timer
+from sgpr_logs.pipeline.stages import NoProgress, PlaceModel, Progress, Stages, Timer
 from sgpr_logs.pipeline.verification import Verified, verify
 
 log = logging.getLogger("sgpr_logs.pipeline")
@@ -79,14 +79,14 @@ def run_detection(
 def run_stages(run: Run) -> DetectionResult:
     """The stages in order; each reads and fills `run` (files go to `run.stage_dir`, None: none)."""
     with run.timer("model"):
-        run.model = run.stages.load_model(run.cfg)
+        run.model = model = run.stages.load_model(run.cfg)
     kfs, run.fixed_frame, cloud_topic = collect_keyframes(
-        run.path, run.cfg, run.stages, run.model, run.timer, run.progress
+        run.path, run.cfg, run.stages, model, run.timer, run.progress
     )
     run.take_keyframes(kfs, cloud_topic)
     with run.timer("score"):
         matches = search(
-            run.model,
+            model,
             run.E,
             run.stamps,
             run.travelled,
@@ -117,7 +117,7 @@ class Run:
     stages: Stages
     stage_dir: Path | None = None  # the staged results folder; None: nothing is written
     timer: Timer = field(default_factory=Timer)
-    model: Any = None
+    model: PlaceModel | None = None  # set by the first stage
     fixed_frame: str = "map"
     kfs: Keyframes = field(default_factory=Keyframes)
     stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -189,22 +189,7 @@ class Run:
         if self.stage_dir is None:
             return
         with self.timer("write"):
-            self.files = write_outputs(
-                self.stage_dir,
-                self.cfg,
-                self.candidates,
-                self.keyframes,
-                self.kfs,
-                self.E,
-                self.poses,
-                self.stamps,
-                self.fixed_frame,
-                self.evaluation,
-                self.input_mcap,
-                self.path,
-                self.model,
-                dump_config(self.cfg),
-            )
+            self.files = write_outputs(self.stage_dir, self)
         if self.report is not None:
             with self.timer("evaluate"):
                 self.files += self.report.write(self.stage_dir / "evaluation", self.cfg.threshold)

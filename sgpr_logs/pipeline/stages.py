@@ -1,20 +1,26 @@
-"""The other modules' entry points the pipeline calls (`Stages`, tests pass small fakes), the
-progress protocol and the per-stage timer."""
+"""The other modules' entry points the pipeline calls (`Stages`), the protocols of what they
+exchange (the real classes satisfy them; tests inject fakes that do too), the progress protocol
+and the per-stage timer."""
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from sgpr_logs.config import DetectConfig
+from sgpr_logs.records import NodeGraph, PosedScan
+
+if TYPE_CHECKING:
+    from sgpr_logs.label_maps import LabelMap
+    from sgpr_logs.reader.containers import TopicInfo
+    from sgpr_logs.reader.topic_roles import TopicRoles
+    from sgpr_logs.semantic_graph import GraphConfig
 
 EMBED_BATCH = 256
 STAGES = ("model", "read", "keyframes", "graphs", "embed", "score", "geometry", "write", "evaluate")
@@ -39,64 +45,94 @@ class NoProgress:
         pass
 
 
-# -- the stages of other modules, replaceable for tests -----------------------------------------
+# -- what the stages exchange: the real classes satisfy these, and so must a test's fakes -------
 
 
-def _real_open_log(path: Path, read: dict[str, Any]):
-    from sgpr_logs.reader import ReadOptions, open_log
+class ScanLog(Protocol):
+    """An open log (`reader.Log`): its topic roles and index, read by `posed_scans`."""
 
-    return open_log(path, ReadOptions(**read))
-
-
-def _real_posed_scans(log_, keep: Callable[[int, np.ndarray, int], bool] | None = None) -> Iterator[Any]:
-    from sgpr_logs.sync import posed_scans
-
-    return posed_scans(log_, keep)
+    @property
+    def roles(self) -> TopicRoles: ...
+    def topics(self) -> dict[str, TopicInfo]: ...
+    def close(self) -> None: ...
 
 
-def _real_keyframer(cfg: DetectConfig) -> Callable[[int, np.ndarray, int], bool]:
-    """A predicate over (stamp_ns, pose, scan index): True for the scans that become keyframes,
-    asked before a cloud is decoded, so the others never are."""
-    from sgpr_logs.keyframes import KeyframeConfig, Keyframer
+class ScanFilter(Protocol):
+    """`keep(stamp_ns, pose, index)` for `posed_scans`: True for the scans that become keyframes,
+    asked before a cloud is decoded; `retract()` takes back the last one when its cloud is empty."""
 
-    names = {f.name for f in dataclasses.fields(KeyframeConfig)}
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int, /) -> bool: ...
+    def retract(self) -> None: ...
+
+
+class GraphBuilder(Protocol):
+    """(xyz, labels) of one cloud -> its graph; picklable, so graph workers can be handed it."""
+
+    def __call__(self, xyz: np.ndarray, labels: np.ndarray, /) -> NodeGraph: ...
+
+
+class PlaceModel(Protocol):
+    """The network (`model.SGPRModel`): graph embeddings, then scores between embeddings."""
+
+    @property
+    def source(self) -> str: ...
+    def embed_graphs(self, graphs: Sequence[NodeGraph], batch: int = 64) -> np.ndarray: ...
+    def score_matrix(
+        self, e_q: np.ndarray, e_d: np.ndarray, block: int = 1024, order: str | None = None
+    ) -> np.ndarray: ...
+
+
+# -- the stages of other modules (the defaults of `Stages`) --------------------------------------
+
+
+def open_log(path: Path, read: dict[str, Any]) -> ScanLog:
+    from sgpr_logs.reader import ReadOptions
+    from sgpr_logs.reader import open_log as open_reader_log
+
+    return open_reader_log(path, ReadOptions(**read))
+
+
+def posed_scans(log_: ScanLog, keep: ScanFilter) -> Iterator[PosedScan]:
+    from sgpr_logs.sync import posed_scans as sync_posed_scans
+
+    return sync_posed_scans(log_, keep)
+
+
+def keyframe_filter(cfg: DetectConfig) -> ScanFilter:
+    """The keyframer of `cfg`'s spacing as a `ScanFilter`."""
+    from sgpr_logs.keyframes import KeyframeConfig, KeyframeFilter, Keyframer
+
     wanted = {
         "distance_m": cfg.keyframe_distance_m,
         "angle_deg": cfg.keyframe_angle_deg,
         "time_s": cfg.keyframe_time_s,
     }
-    kwargs = {k: v for k, v in wanted.items() if v is not None and k in names}
-    return _KeyframeFilter(Keyframer(KeyframeConfig(**kwargs)))
+    kwargs = {k: v for k, v in wanted.items() if v is not None}
+    return KeyframeFilter(Keyframer(KeyframeConfig(**kwargs)))
 
 
-class _KeyframeFilter:
-    """keep(stamp_ns, pose, index) for `posed_scans`, with `retract` for a cloud that turns out empty."""
-
-    def __init__(self, keyframer) -> None:
-        self.keyframer = keyframer
-
-    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool:
-        return self.keyframer.accept(stamp_ns, pose, index) is not None
-
-    def retract(self) -> None:
-        self.keyframer.retract()
-
-
-def _real_build_graph(cfg: DetectConfig) -> Callable[[np.ndarray, np.ndarray], Any]:
+def graph_builder(cfg: DetectConfig) -> GraphBuilder:
     from sgpr_logs.label_maps import LabelMap
     from sgpr_logs.semantic_graph import GraphConfig
 
-    # A partial of a module-level function, so that worker processes can be handed it.
-    return functools.partial(_build_graph_with, GraphConfig(), LabelMap.resolve(cfg.label_map))
+    return SemanticGraphBuilder(GraphConfig(), LabelMap.resolve(cfg.label_map))
 
 
-def _build_graph_with(gcfg, label_map, xyz: np.ndarray, labels: np.ndarray):
-    from sgpr_logs.semantic_graph import build_graph
+@dataclass(frozen=True)
+class SemanticGraphBuilder:
+    """`semantic_graph.build_graph` with a graph config and a label map (a module-level class, so
+    that it pickles by name and small: a graph worker is handed it with each cloud)."""
 
-    return build_graph(xyz, labels, gcfg, label_map=label_map)
+    config: GraphConfig
+    label_map: LabelMap
+
+    def __call__(self, xyz: np.ndarray, labels: np.ndarray, /) -> NodeGraph:
+        from sgpr_logs.semantic_graph import build_graph
+
+        return build_graph(xyz, labels, self.config, label_map=self.label_map)
 
 
-def _real_load_model(cfg: DetectConfig):
+def load_model(cfg: DetectConfig) -> PlaceModel:
     from sgpr_logs.model import SGPRModel
 
     return SGPRModel.load(cfg.weights)
@@ -104,13 +140,14 @@ def _real_load_model(cfg: DetectConfig):
 
 @dataclass
 class Stages:
-    """The other modules' entry points the pipeline calls (tests pass small fakes)."""
+    """The other modules' entry points the pipeline calls; tests replace them with fakes that
+    satisfy the same protocols."""
 
-    open_log: Callable[[Path, dict[str, Any]], Any] = _real_open_log
-    posed_scans: Callable[..., Iterator[Any]] = _real_posed_scans  # (log, keep) -> kept posed scans
-    keyframer: Callable[[DetectConfig], Callable[[int, np.ndarray, int], bool]] = _real_keyframer
-    build_graph: Callable[[DetectConfig], Callable[[np.ndarray, np.ndarray], Any]] = _real_build_graph
-    load_model: Callable[[DetectConfig], Any] = _real_load_model
+    open_log: Callable[[Path, dict[str, Any]], ScanLog] = open_log
+    posed_scans: Callable[[ScanLog, ScanFilter], Iterator[PosedScan]] = posed_scans
+    keyframer: Callable[[DetectConfig], ScanFilter] = keyframe_filter
+    build_graph: Callable[[DetectConfig], GraphBuilder] = graph_builder
+    load_model: Callable[[DetectConfig], PlaceModel] = load_model
 
 
 class Timer:

@@ -3,15 +3,17 @@ and forked workers for the geometric check (`fork_map`).
 
 Processes, not threads, where fork is safe: building a graph or checking a shortlist is many
 medium-sized numpy calls, and in threads they wait for the GIL behind the reader (first 90 s of
-the bench drive, 2 cores: 2 threads no faster than 1). A worker's inputs are handed to its
-initializer and inherited through the fork, never pickled per task; the parent keeps none.
+the bench drive, 2 cores: 2 threads no faster than 1). A graph worker is handed its builder (small)
+with each cloud; a geometry worker's inputs (every graph) are too large to send per task, so they
+are handed to the pool's initializer and inherited through the fork, never pickled; the parent
+keeps none.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -21,7 +23,9 @@ import numpy as np
 INFLIGHT_PER_WORKER = 2
 GRAPH_WORKER_NICENESS = 5
 
-# In a worker process only: what its pool's initializer handed it. Empty in the parent.
+# A forked geometry worker's inputs, set by the pool's initializer in the child only (empty in the
+# parent). A module-level name because a process pool sends a task's function by its qualified
+# name: that is the only way the task can reach what the child inherited through the fork.
 _in_worker: dict[str, Any] = {}
 
 
@@ -70,8 +74,8 @@ def timed_graph(graph_of: Callable, xyz: np.ndarray, labels: np.ndarray) -> tupl
 
 class GraphPool:
     """`submit(xyz, labels)` -> a job, `result(job)` -> (graph, seconds): built here at once for
-    one worker, else on `workers` processes (threads where fork is not safe, and for a builder
-    that cannot be sent to a process, such as a test's closure).
+    one worker, else on `workers` processes (threads where fork is not safe). The builder goes
+    with each cloud, so it must pickle (a `stages.GraphBuilder`).
 
     The processes are forked at once, before the reader starts its threads, so they copy a quiet
     process and never re-import the caller's script.
@@ -79,29 +83,19 @@ class GraphPool:
 
     def __init__(self, graph_of: Callable, workers: int) -> None:
         self.graph_of = graph_of
-        self.processes = False
-        self.pool: Any = None
+        self.pool: Executor | None = None
         if workers <= 1:
             return
-        from multiprocessing.reduction import ForkingPickler
-
-        try:
-            ForkingPickler.dumps(graph_of)
-            self.processes = can_fork()
-        except Exception:  # a local function: threads share it
-            self.processes = False
-        if not self.processes:
+        if not can_fork():
             self.pool = ThreadPoolExecutor(workers, thread_name_prefix="graphs")
             return
-        self.pool = _forked_pool(workers, graph_of, GRAPH_WORKER_NICENESS)
+        self.pool = _forked_pool(workers, None, GRAPH_WORKER_NICENESS)
         for job in [self.pool.submit(int, 0) for _ in range(workers)]:  # start them now
             job.result()
 
     def submit(self, xyz: np.ndarray, labels: np.ndarray) -> Any:
         if self.pool is None:
             return timed_graph(self.graph_of, xyz, labels)
-        if self.processes:
-            return self.pool.submit(_call_in_worker, timed_graph, xyz, labels)
         return self.pool.submit(timed_graph, self.graph_of, xyz, labels)
 
     def result(self, job: Any) -> tuple[Any, float]:
