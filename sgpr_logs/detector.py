@@ -1,7 +1,7 @@
 """Loop-closure candidates from pair scores: exclusion window, top-k, threshold, duplicate suppression.
 
 Scores arrive in blocks of query rows against all earlier keyframes, so a drive of any length is
-searched with memory bounded by the block size; `detect_loops` is the same on a full matrix.
+searched with memory bounded by the block size (`pipeline.retrieval.search` feeds the blocks).
 Everything here is plain numpy over keyframe indices, stamps and travelled distance.
 """
 
@@ -245,33 +245,3 @@ def iter_blocks(n: int, block: int) -> Iterable[tuple[int, int]]:
     """Query row ranges [q0, q1) covering 0..n."""
     for q0 in range(0, n, block):
         yield q0, min(n, q0 + block)
-
-
-def detect_loops(
-    scores: np.ndarray,
-    stamps_ns: np.ndarray,
-    travelled_m: np.ndarray,
-    *,
-    threshold: float = 0.5,
-    top_k: int = 1,
-    time_window_s: float = 30.0,
-    distance_window_m: float = 30.0,
-    nms_radius_m: float = 5.0,
-    all_queries: bool = False,
-    block: int = 512,
-) -> tuple[Matches, CandidateTable]:
-    """Candidates from a full (N, N) score matrix S[query, database] (no geometric check).
-
-    Returns all top-k matches (for evaluation) and the decided candidate rows.
-    """
-    scores = np.asarray(scores)
-    n = scores.shape[0]
-    parts = []
-    for q0, q1 in iter_blocks(n, block):
-        rows = np.arange(q0, q1)
-        cols = np.arange(q1)
-        mask = eligible_mask(rows, cols, stamps_ns, travelled_m, time_window_s, distance_window_m)
-        parts.append(top_k_block(rows, cols, scores[q0:q1, :q1], mask, top_k))
-    matches = Matches.concat(parts)
-    candidates = select_candidates(matches, threshold, all_queries)
-    return matches, decide(candidates, threshold, travelled_m, nms_radius_m)

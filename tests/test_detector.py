@@ -1,24 +1,95 @@
-"""Detector on hand-made score matrices: exclusion windows, threshold, top-k, suppression."""
+"""Detector on hand-made score matrices: exclusion windows, threshold, top-k, suppression. Whole
+searches go through the pipeline's own block search (`pipeline.retrieval.search`) and decision
+(`pipeline.verification.verify`, without the geometric check), checked against a brute force."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from sgpr_logs.config import DetectConfig
 from sgpr_logs.detector import (
     STATUS_ACCEPTED,
     STATUS_BELOW_THRESHOLD,
     STATUS_GEOMETRY,
     STATUS_SUPPRESSED,
     decide,
-    detect_loops,
     eligible_mask,
     select_candidates,
     suppress_duplicates,
     top_k_block,
     travelled_distance,
 )
+from sgpr_logs.pipeline import retrieval
+from sgpr_logs.pipeline.stages import NoProgress
+from sgpr_logs.pipeline.verification import verify
 
 S_NS = 1_000_000_000
+
+
+class MatrixModel:
+    """A `stages.PlaceModel` over a fixed score matrix S[query, database]: keyframe i's embedding
+    is [i], so the search scores exactly the entries of S it asks for."""
+
+    source = "matrix"
+
+    def __init__(self, scores: np.ndarray) -> None:
+        self.scores = np.asarray(scores, dtype=np.float32)
+
+    def embed_graphs(self, graphs, batch=64):
+        return np.arange(len(graphs), dtype=np.float32)[:, None]
+
+    def score_matrix(self, e_q, e_d, block=1024, order=None):
+        return self.scores[np.ix_(e_q[:, 0].astype(int), e_d[:, 0].astype(int))]
+
+
+def _detect(scores: np.ndarray, stamps: np.ndarray, travelled: np.ndarray, **options):
+    """(all top-k matches, decided candidate rows) the pipeline finds for a full score matrix."""
+    options = {"top_k": 1, "geometry_check": False, "verify_top_k": 0, **options}
+    cfg = DetectConfig(**options)
+    model = MatrixModel(scores)
+    E = model.embed_graphs(range(len(scores)))
+    matches = retrieval.search(model, E, stamps, travelled, cfg)
+    return matches, verify(matches, [], travelled, cfg, NoProgress()).table
+
+
+def _brute_force_top_k(scores, stamps, travelled, k, time_window_s=30.0, distance_window_m=30.0):
+    """Per query, in order: the k best (match, score) of the earlier keyframes outside both
+    windows, by score then lower index, pair by pair."""
+    out = []
+    for q in range(len(scores)):
+        eligible = [
+            j
+            for j in range(q)
+            if (stamps[q] - stamps[j]) * 1e-9 >= time_window_s
+            and travelled[q] - travelled[j] >= distance_window_m
+        ]
+        ranked = sorted(eligible, key=lambda j: (-float(scores[q, j]), j))[:k]
+        out += [(q, j, float(scores[q, j]), r) for r, j in enumerate(ranked)]
+    return out
+
+
+@pytest.mark.parametrize(("k", "block", "col_block"), [(1, 512, 2048), (3, 7, 2048), (4, 16, 5), (50, 9, 11)])
+def test_block_search_equals_brute_force(
+    monkeypatch: pytest.MonkeyPatch, k: int, block: int, col_block: int
+) -> None:
+    rng = np.random.default_rng(k + block)
+    n = 90
+    stamps = np.cumsum(rng.integers(200_000_000, 1_500_000_000, n)).astype(np.int64)
+    travelled = np.cumsum(rng.uniform(0.0, 3.0, n))  # standing still at times
+    scores = rng.random((n, n)).astype(np.float32)
+    scores[rng.random((n, n)) < 0.05] = 0.5  # ties: the lower index first
+    monkeypatch.setattr(retrieval, "COL_BLOCK", col_block)
+    matches, table = _detect(scores, stamps, travelled, top_k=k, block_size=block, threshold=0.9)
+    found = [
+        (int(q), int(m), float(sc), int(r))
+        for q, m, sc, r in zip(matches.query, matches.match, matches.score, matches.rank, strict=True)
+    ]
+    expected = _brute_force_top_k(scores, stamps, travelled, k)
+    assert len(found) > 0 and found == expected
+    # The candidates: every match at or above the threshold, in query then rank order.
+    above = [(q, m) for q, m, sc, _ in expected if sc >= 0.9]
+    assert len(above) > 0 and above == list(zip(table.query, table.match, strict=True))
 
 
 def _track(n: int, dt_s: float = 1.0, speed: float = 2.0):
@@ -51,7 +122,7 @@ def test_window_excludes_a_perfect_recent_score() -> None:
     S = np.full((n, n), 0.1, dtype=np.float32)
     S[np.arange(1, n), np.arange(n - 1)] = 0.99  # the previous keyframe looks identical
     S[70, 5] = 0.8  # a real revisit
-    matches, table = detect_loops(S, stamps, travelled, threshold=0.5)
+    matches, table = _detect(S, stamps, travelled, threshold=0.5)
     assert list(zip(table.query, table.match, strict=True)) == [(70, 5)]
     assert table.status[0] == STATUS_ACCEPTED
     # Queries before 30 s have no eligible match at all.
@@ -65,11 +136,11 @@ def test_threshold_and_all_queries() -> None:
     S = rng.uniform(0, 0.4, (n, n)).astype(np.float32)
     S[50, 3] = 0.9
     S[55, 8] = 0.6
-    _, t = detect_loops(S, stamps, travelled, threshold=0.7)
+    _, t = _detect(S, stamps, travelled, threshold=0.7)
     assert list(t.query) == [50]
-    _, t = detect_loops(S, stamps, travelled, threshold=0.5)
+    _, t = _detect(S, stamps, travelled, threshold=0.5)
     assert list(t.query) == [50, 55]
-    _, t = detect_loops(S, stamps, travelled, threshold=0.7, all_queries=True)
+    _, t = _detect(S, stamps, travelled, threshold=0.7, all_queries=True)
     assert list(t.query) == list(range(30, 60))  # every query with an eligible match, once
     assert set(t.status[t.query != 50]) == {STATUS_BELOW_THRESHOLD}
     assert t.status[list(t.query).index(50)] == STATUS_ACCEPTED
