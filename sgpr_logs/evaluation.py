@@ -23,6 +23,7 @@ import pandas as pd
 
 from sgpr_logs.detector import eligible_mask, iter_blocks
 from sgpr_logs.transforms import quats_to_matrices, relative_pose, rotation_angle_deg
+from sgpr_logs.writers.csv_tables import POSE_COLUMNS
 
 NEG_BINS = 1 << 20
 MAX_CURVE_ROWS = 2000
@@ -222,7 +223,7 @@ def accepted_report(candidates: pd.DataFrame, gt_poses: np.ndarray, radius_m: fl
         "precision": float(tp.mean()) if len(acc) else float("nan"),
     }
     if {"x", "qw"} <= set(acc.columns) and len(acc):
-        est = acc[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(float)
+        est = acc[POSE_COLUMNS].to_numpy(float)
         has = np.isfinite(est).all(axis=1) & tp
         t_err, r_err = [], []
         for k in np.flatnonzero(has):

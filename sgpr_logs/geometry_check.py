@@ -15,13 +15,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
 from sgpr_logs.geometry.correspondences import Batch, exclusive_cumsum, gravity, sum_squares
 from sgpr_logs.geometry.ransac import draw_samples, hypotheses, pick_best, score_hypotheses
 from sgpr_logs.geometry.refine import refine, rotate
+from sgpr_logs.records import NodeGraph
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 
 @dataclass(frozen=True)
@@ -38,30 +42,26 @@ class RelativePose:
         return RelativePose(False, np.full((4, 4), np.nan), 0, float("nan"))
 
 
+class CheckOptions(TypedDict, total=False):
+    """The check's options (`estimate_relative_poses` documents them and holds the defaults)."""
+
+    mode: str
+    inlier_m: float
+    iterations: int
+    min_inliers: int
+    min_inlier_ratio: float
+    max_offset_m: float | None
+
+
 def estimate_relative_pose(
-    query_graph: Any,
-    match_graph: Any,
+    query_graph: NodeGraph,
+    match_graph: NodeGraph,
     *,
-    mode: str = "2d",
-    inlier_m: float = 1.0,
-    iterations: int = 200,
-    min_inliers: int = 6,
-    min_inlier_ratio: float = 0.0,
-    max_offset_m: float | None = None,
     seed: int | tuple[int, ...] = 0,
+    **options: Unpack[CheckOptions],
 ) -> RelativePose:
     """`estimate_relative_poses` with one match graph and its seed."""
-    return estimate_relative_poses(
-        query_graph,
-        [match_graph],
-        [seed],
-        mode=mode,
-        inlier_m=inlier_m,
-        iterations=iterations,
-        min_inliers=min_inliers,
-        min_inlier_ratio=min_inlier_ratio,
-        max_offset_m=max_offset_m,
-    )[0]
+    return estimate_relative_poses(query_graph, [match_graph], [seed], **options)[0]
 
 
 def _median_per_pair(x: np.ndarray, w: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -74,8 +74,8 @@ def _median_per_pair(x: np.ndarray, w: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def estimate_relative_poses(
-    query_graph: Any,
-    match_graphs: Sequence[Any],
+    query_graph: NodeGraph,
+    match_graphs: Sequence[NodeGraph],
     seeds: Sequence[Any],
     *,
     mode: str = "2d",

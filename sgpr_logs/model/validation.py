@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sgpr_logs.detector import eligible_mask
 from sgpr_logs.model.keyframe_sets import KeyframeSet
 
 
@@ -24,9 +25,18 @@ def _f1_max(scores: np.ndarray, hits: np.ndarray, n_relevant: int) -> tuple[floa
 
 
 def eligible(stamps_ns: np.ndarray, time_gap_s: float) -> np.ndarray:
-    """(M, M) bool: column j is earlier than row i by at least the time gap."""
-    t = np.asarray(stamps_ns, dtype=np.int64)
-    return (t[:, None] - t[None, :]).astype(np.float64) * 1e-9 >= time_gap_s
+    """(M, M) bool: column j is an earlier keyframe than row i by at least the time gap (the
+    detector's exclusion window without its distance part)."""
+    idx = np.arange(len(stamps_ns))
+    return eligible_mask(idx, idx, stamps_ns, np.zeros(len(idx)), time_gap_s, 0.0)
+
+
+def _eligible_and_near(
+    stamps_ns: np.ndarray, distances: np.ndarray, time_gap_s: float, positive_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(M, M) eligible pairs, and those of them within `positive_m`."""
+    ok = eligible(stamps_ns, time_gap_s)
+    return ok, ok & (distances <= positive_m)
 
 
 def per_query_f1_max(
@@ -36,13 +46,13 @@ def per_query_f1_max(
     time_gap_s: float = 30.0,
     positive_m: float = 3.0,
 ) -> dict[str, float]:
-    ok = eligible(stamps_ns, time_gap_s)
+    ok, near = _eligible_and_near(stamps_ns, distances, time_gap_s, positive_m)
     has = ok.any(axis=1)
     masked = np.where(ok, scores, -np.inf)
     best = masked.argmax(axis=1)
     rows = np.flatnonzero(has)
     hit = distances[rows, best[rows]] <= positive_m
-    revisit = np.asarray((ok & (distances <= positive_m)).any(axis=1))  # any(axis): typed as maybe a scalar
+    revisit = np.asarray(near.any(axis=1))  # any(axis): typed as maybe a scalar
     f1, threshold = _f1_max(masked[rows, best[rows]], hit, int(revisit.sum()))
     return {
         "per_query_f1_max": f1,
@@ -60,8 +70,8 @@ def pair_f1_max(
     positive_m: float = 3.0,
     negative_m: float = 20.0,
 ) -> dict[str, float]:
-    ok = eligible(stamps_ns, time_gap_s)
-    pos, neg = ok & (distances <= positive_m), ok & (distances >= negative_m)
+    ok, pos = _eligible_and_near(stamps_ns, distances, time_gap_s, positive_m)
+    neg = ok & (distances >= negative_m)
     keep = pos | neg
     f1, threshold = _f1_max(scores[keep], pos[keep], int(pos.sum()))
     return {"pair_f1_max": f1, "pair_threshold": threshold, "pairs_positive": float(pos.sum())}

@@ -16,7 +16,7 @@ from sgpr_logs.detector import STATUS_ACCEPTED
 from sgpr_logs.errors import ConfigError, printable
 from sgpr_logs.pipeline.keyframes import Keyframes
 from sgpr_logs.transforms import poses_from, poses_to_tq, relative_pose
-from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, KEYFRAME_COLUMNS
+from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, POSE_COLUMNS
 
 if TYPE_CHECKING:
     from sgpr_logs.pipeline.run import Run
@@ -55,7 +55,7 @@ def keyframe_frame(kfs: Keyframes) -> pd.DataFrame:
             "scan_index": np.asarray(kfs.scan_index, dtype=np.int64),
         }
     )
-    for name, value in zip(KEYFRAME_COLUMNS[3:10], _pose_columns(poses), strict=True):
+    for name, value in zip(POSE_COLUMNS, _pose_columns(poses), strict=True):
         df[name] = value
     df["nodes"] = np.asarray([len(g.classes) for g in kfs.graphs], dtype=np.int64)
     df["points"] = np.asarray(kfs.points, dtype=np.int64)
@@ -72,10 +72,8 @@ def _pose_columns(poses: np.ndarray) -> list[np.ndarray]:
 
 def pose_matrices(df: pd.DataFrame, prefix: str = "") -> np.ndarray:
     """(N, 4, 4) poses from a table's x y z qx qy qz qw columns (with a prefix: gt_x ...)."""
-    return poses_from(
-        df[[f"{prefix}{c}" for c in "xyz"]].to_numpy(float),
-        df[[f"{prefix}q{c}" for c in "xyzw"]].to_numpy(float),
-    )
+    values = df[[f"{prefix}{c}" for c in POSE_COLUMNS]].to_numpy(float)
+    return poses_from(values[:, :3], values[:, 3:])
 
 
 def candidate_frame(
@@ -92,7 +90,7 @@ def candidate_frame(
             "accepted": table.status == STATUS_ACCEPTED,
         }
     )
-    for k, name in enumerate(("x", "y", "z", "qx", "qy", "qz", "qw")):
+    for k, name in enumerate(POSE_COLUMNS):
         df[name] = pose[:, k]
     df["inliers"] = pd.array(np.where(inliers >= 0, inliers, 0), dtype="Int64")
     df.loc[inliers < 0, "inliers"] = pd.NA
@@ -145,11 +143,9 @@ def write_outputs(out_dir: Path, run: Run) -> list[Path]:
     files.append(out_dir / "embeddings.npy")
     acc = candidates[candidates["accepted"]]
     loops = []
-    for q, m, *vals in acc[["query_index", "match_index", "x", "y", "z", "qx", "qy", "qz", "qw"]].itertuples(
-        index=False
-    ):
+    for q, m, *vals in acc[["query_index", "match_index", *POSE_COLUMNS]].itertuples(index=False):
         if np.isfinite(vals).all():
-            T = pose_matrices(pd.DataFrame([vals], columns=["x", "y", "z", "qx", "qy", "qz", "qw"]))[0]
+            T = pose_matrices(pd.DataFrame([vals], columns=POSE_COLUMNS))[0]
         else:  # no geometric estimate: the odometry's relative pose is the best guess
             T = relative_pose(poses[q], poses[m])
         loops.append((int(q), int(m), T))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -17,6 +16,7 @@ from sgpr_logs.detector import (
     select_candidates,
     verified_confidence,
 )
+from sgpr_logs.geometry_check import CheckOptions
 from sgpr_logs.pipeline import workers
 from sgpr_logs.pipeline.stages import Progress
 from sgpr_logs.transforms import matrices_to_quats
@@ -94,16 +94,16 @@ def check_rows(rows: Matches, graphs: list, cfg: DetectConfig, progress: Progres
     return ok, pose, inliers, residual
 
 
-def geometry_options(cfg: DetectConfig) -> dict[str, Any]:
+def geometry_options(cfg: DetectConfig) -> CheckOptions:
     """The geometric check's keyword options from a config (`geometry_check.estimate_relative_pose(s)`)."""
-    return {
-        "mode": cfg.geometry_mode,
-        "inlier_m": cfg.geometry_inlier_m,
-        "iterations": cfg.geometry_iterations,
-        "min_inliers": cfg.geometry_min_inliers,
-        "min_inlier_ratio": cfg.geometry_min_inlier_ratio,
-        "max_offset_m": cfg.geometry_max_offset_m,
-    }
+    return CheckOptions(
+        mode=cfg.geometry_mode,
+        inlier_m=cfg.geometry_inlier_m,
+        iterations=cfg.geometry_iterations,
+        min_inliers=cfg.geometry_min_inliers,
+        min_inlier_ratio=cfg.geometry_min_inlier_ratio,
+        max_offset_m=cfg.geometry_max_offset_m,
+    )
 
 
 def _verify_one(q: int, ms: list[int], graphs: list, cfg: DetectConfig) -> list:

@@ -9,6 +9,7 @@ import pandas as pd
 
 from sgpr_logs.writers.atomic_files import atomic_write
 
+POSE_COLUMNS = ["x", "y", "z", "qx", "qy", "qz", "qw"]  # a pose: translation, quaternion x y z w
 CANDIDATE_COLUMNS = [
     "query_index",
     "query_stamp_ns",
@@ -16,33 +17,14 @@ CANDIDATE_COLUMNS = [
     "match_stamp_ns",
     "score",
     "accepted",
-    "x",
-    "y",
-    "z",
-    "qx",
-    "qy",
-    "qz",
-    "qw",
+    *POSE_COLUMNS,
     "inliers",
     "residual",
     "rank",
     "status",
 ]
-KEYFRAME_COLUMNS = [
-    "index",
-    "stamp_ns",
-    "scan_index",
-    "x",
-    "y",
-    "z",
-    "qx",
-    "qy",
-    "qz",
-    "qw",
-    "nodes",
-    "points",
-]
-GT_COLUMNS = ["gt_x", "gt_y", "gt_z", "gt_qx", "gt_qy", "gt_qz", "gt_qw"]
+KEYFRAME_COLUMNS = ["index", "stamp_ns", "scan_index", *POSE_COLUMNS, "nodes", "points"]
+GT_COLUMNS = [f"gt_{c}" for c in POSE_COLUMNS]
 VERIFIED_COLUMNS = ["verified_match", "verified_confidence"]  # with the geometric check
 
 FORMATS = {

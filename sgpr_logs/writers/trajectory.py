@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 
 from sgpr_logs.writers.atomic_files import atomic_write
+from sgpr_logs.writers.csv_tables import GT_COLUMNS, POSE_COLUMNS
 
-POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")
 FORMATS = ("%.6f",) * 3 + ("%.9f",) * 4  # keyframes.csv's
 
 
@@ -43,11 +43,11 @@ def write_keyframe_trajectories(out_dir: str | Path, keyframes: pd.DataFrame) ->
         write_tum(
             out / "keyframes.tum",
             stamps,
-            keyframes[list(POSE)].to_numpy(np.float64),
+            keyframes[POSE_COLUMNS].to_numpy(np.float64),
             "keyframe poses of the LiDAR (as keyframes.csv): stamp_s x y z qx qy qz qw",
         )
     ]
-    gt = [f"gt_{c}" for c in POSE]
+    gt = GT_COLUMNS
     if set(gt) <= set(keyframes.columns):
         files.append(
             write_tum(
