@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -58,6 +58,7 @@ class PosedScan:
     extras: dict = field(default_factory=dict)
 
 
+@runtime_checkable
 class NodeGraph(Protocol):
     """What the model, the geometric check and the writers read of a scan's graph: its nodes'
     classes, centroids (sensor frame) and point counts, the ground height under the sensor and the

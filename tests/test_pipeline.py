@@ -179,6 +179,29 @@ def fake_stages(poses=None, **log_kwargs) -> Stages:
     )
 
 
+def test_the_fakes_and_the_real_stages_implement_the_same_protocols(tmp_path: Path) -> None:
+    """Production calls the stages without checks: every fake must have what the protocol names."""
+    from sgpr_logs.model.keyframe_sets import CachedGraph
+    from sgpr_logs.pipeline import GraphBuilder, PlaceModel, ScanFilter, ScanLog, stages
+    from sgpr_logs.records import NodeGraph
+    from sgpr_logs.semantic_graph import SemanticGraph
+
+    fakes = fake_stages()
+    cfg = DetectConfig()
+    assert isinstance(fakes.open_log(tmp_path / "drive.mcap", {}), ScanLog)
+    assert isinstance(fakes.keyframer(cfg), ScanFilter) and isinstance(
+        stages.keyframe_filter(cfg), ScanFilter
+    )
+    assert isinstance(fakes.build_graph(cfg), GraphBuilder) and isinstance(
+        stages.graph_builder(cfg), GraphBuilder
+    )
+    assert isinstance(fakes.load_model(cfg), PlaceModel)
+    z = np.zeros(0, np.int64)
+    for graph in (FakeGraph(z, np.zeros((0, 3), np.float32), z), SemanticGraph.empty(), CachedGraph(z, z, z)):
+        assert isinstance(graph, NodeGraph)
+    assert not isinstance(object(), ScanLog) and not isinstance(lambda *a: True, ScanFilter)
+
+
 @pytest.fixture
 def log_path(tmp_path: Path) -> Path:
     p = tmp_path / "drive.mcap"

@@ -14,6 +14,7 @@ from sgpr_logs.model.features import COORDINATE_MODES, batch_arrays
 from sgpr_logs.model.network import SGPRNet
 from sgpr_logs.model.scoring import PAIR_ORDERS, score_matrix
 from sgpr_logs.model.weights import load_weights
+from sgpr_logs.records import NodeGraph
 
 DEFAULT_PAIR_ORDER = "mean"
 
@@ -57,7 +58,7 @@ class SGPRModel:
     def embedding_size(self) -> int:
         return self.net.config.filters_3
 
-    def embed_graphs(self, graphs: Sequence[Any], batch: int = 64) -> np.ndarray:
+    def embed_graphs(self, graphs: Sequence[NodeGraph], batch: int = 64) -> np.ndarray:
         """(N, 32) float32 graph vectors; compute once per keyframe and cache."""
         out = np.zeros((len(graphs), self.embedding_size), dtype=np.float32)
         with torch.inference_mode():

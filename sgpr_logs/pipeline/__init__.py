@@ -6,9 +6,9 @@ only its graph (at most 100 nodes), its 32-d embedding, pose and stamp are kept,
 scored in blocks of query rows, so memory grows with the number of keyframes times the block size,
 never with the points.
 
-Modules: `stages` (the hooks tests replace, progress, timer), `keyframes` (`Keyframes`), `collect`
-(streaming keyframe collection), `workers` (all parallelism), `retrieval`, `verification`,
-`outputs`, `evaluate`, `run`.
+Modules: `stages` (the other modules' entry points and the protocols of what they exchange,
+progress, timer), `keyframes` (`Keyframes`), `collect` (streaming keyframe collection), `workers`
+(all parallelism), `retrieval`, `verification`, `outputs`, `evaluate`, `run`.
 """
 
 from sgpr_logs.config import resolve_config
@@ -18,17 +18,30 @@ from sgpr_logs.pipeline.keyframes import Keyframes
 from sgpr_logs.pipeline.outputs import default_output_dir, input_mcap_path, versions
 from sgpr_logs.pipeline.retrieval import score_blocks, search
 from sgpr_logs.pipeline.run import DetectionResult, Run, detect, run_detection, run_stages
-from sgpr_logs.pipeline.stages import STAGES, NoProgress, Progress, Stages
+from sgpr_logs.pipeline.stages import (
+    STAGES,
+    GraphBuilder,
+    NoProgress,
+    PlaceModel,
+    Progress,
+    ScanFilter,
+    ScanLog,
+    Stages,
+)
 from sgpr_logs.pipeline.verification import geometry_options
 
 __all__ = [
     "STAGES",
     "DetectionResult",
+    "GraphBuilder",
     "KeyframeCollector",
     "Keyframes",
     "NoProgress",
+    "PlaceModel",
     "Progress",
     "Run",
+    "ScanFilter",
+    "ScanLog",
     "Stages",
     "collect_keyframes",
     "default_output_dir",

@@ -9,7 +9,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -48,6 +48,7 @@ class NoProgress:
 # -- what the stages exchange: the real classes satisfy these, and so must a test's fakes -------
 
 
+@runtime_checkable
 class ScanLog(Protocol):
     """An open log (`reader.Log`): its topic roles and index, read by `posed_scans`."""
 
@@ -57,6 +58,7 @@ class ScanLog(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
 class ScanFilter(Protocol):
     """`keep(stamp_ns, pose, index)` for `posed_scans`: True for the scans that become keyframes,
     asked before a cloud is decoded; `retract()` takes back the last one when its cloud is empty."""
@@ -65,12 +67,14 @@ class ScanFilter(Protocol):
     def retract(self) -> None: ...
 
 
+@runtime_checkable
 class GraphBuilder(Protocol):
     """(xyz, labels) of one cloud -> its graph; picklable, so graph workers can be handed it."""
 
     def __call__(self, xyz: np.ndarray, labels: np.ndarray, /) -> NodeGraph: ...
 
 
+@runtime_checkable
 class PlaceModel(Protocol):
     """The network (`model.SGPRModel`): graph embeddings, then scores between embeddings."""
 

@@ -14,9 +14,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from sgpr_logs.pipeline.stages import GraphBuilder
+    from sgpr_logs.records import NodeGraph
 
 # Clouds handed to each graph worker ahead of the results taken back: room for the reader to run
 # on while the workers catch up (each holds its xyz and labels, about 2 MB at 120k points).
@@ -65,7 +69,7 @@ def _forked_pool(workers: int, state: Any, niceness: int = 0):
     )
 
 
-def timed_graph(graph_of: Callable, xyz: np.ndarray, labels: np.ndarray) -> tuple[Any, float]:
+def timed_graph(graph_of: GraphBuilder, xyz: np.ndarray, labels: np.ndarray) -> tuple[NodeGraph, float]:
     """(graph, seconds to build it)."""
     t0 = time.perf_counter()
     graph = graph_of(xyz, labels)
@@ -81,7 +85,7 @@ class GraphPool:
     process and never re-import the caller's script.
     """
 
-    def __init__(self, graph_of: Callable, workers: int) -> None:
+    def __init__(self, graph_of: GraphBuilder, workers: int) -> None:
         self.graph_of = graph_of
         self.pool: Executor | None = None
         if workers <= 1:
@@ -98,7 +102,7 @@ class GraphPool:
             return timed_graph(self.graph_of, xyz, labels)
         return self.pool.submit(timed_graph, self.graph_of, xyz, labels)
 
-    def result(self, job: Any) -> tuple[Any, float]:
+    def result(self, job: Any) -> tuple[NodeGraph, float]:
         return job.result() if isinstance(job, Future) else job
 
     def shutdown(self) -> None:
