@@ -7,18 +7,20 @@ import time
 from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sgpr_logs import keyframe_checks as checks
 from sgpr_logs.config import DetectConfig
 from sgpr_logs.errors import PoseError
-from sgpr_logs.label_maps import scan_labels
 from sgpr_logs.pipeline import workers
 from sgpr_logs.pipeline.keyframes import Keyframes
 from sgpr_logs.pipeline.stages import EMBED_BATCH, PlaceModel, Progress, ScanLog, Stages, Timer
-from sgpr_logs.reader.topic_roles import TopicRoles
 from sgpr_logs.records import NodeGraph, PosedScan
+
+if TYPE_CHECKING:
+    from sgpr_logs.reader.topic_roles import TopicRoles
 
 
 def collect_keyframes(
@@ -104,6 +106,8 @@ class KeyframeCollector:
 
     def stream(self, the_log: ScanLog, path: Path, cloud_topic: str) -> str:
         """Read every scan, keep the keyframes; the log's fixed frame."""
+        from sgpr_logs.label_maps import scan_labels
+
         fixed_frame = "map"
         self.pool = pool = workers.GraphPool(self.graph_of, self.cfg.workers)
         max_inflight = workers.INFLIGHT_PER_WORKER * self.cfg.workers

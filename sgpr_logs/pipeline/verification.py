@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,10 +17,12 @@ from sgpr_logs.detector import (
     select_candidates,
     verified_confidence,
 )
-from sgpr_logs.geometry_check import CheckOptions
 from sgpr_logs.pipeline import workers
 from sgpr_logs.pipeline.stages import Progress
 from sgpr_logs.transforms import matrices_to_quats
+
+if TYPE_CHECKING:
+    from sgpr_logs.geometry_check import CheckOptions
 
 GEOMETRY_TASK = 64  # queries per task handed to a geometry worker
 GEOMETRY_MIN_PARALLEL = 256  # fewer queries are checked here: forking would cost more than it saves
@@ -96,14 +99,14 @@ def check_rows(rows: Matches, graphs: list, cfg: DetectConfig, progress: Progres
 
 def geometry_options(cfg: DetectConfig) -> CheckOptions:
     """The geometric check's keyword options from a config (`geometry_check.estimate_relative_pose(s)`)."""
-    return CheckOptions(
-        mode=cfg.geometry_mode,
-        inlier_m=cfg.geometry_inlier_m,
-        iterations=cfg.geometry_iterations,
-        min_inliers=cfg.geometry_min_inliers,
-        min_inlier_ratio=cfg.geometry_min_inlier_ratio,
-        max_offset_m=cfg.geometry_max_offset_m,
-    )
+    return {
+        "mode": cfg.geometry_mode,
+        "inlier_m": cfg.geometry_inlier_m,
+        "iterations": cfg.geometry_iterations,
+        "min_inliers": cfg.geometry_min_inliers,
+        "min_inlier_ratio": cfg.geometry_min_inlier_ratio,
+        "max_offset_m": cfg.geometry_max_offset_m,
+    }
 
 
 def _verify_one(q: int, ms: list[int], graphs: list, cfg: DetectConfig) -> list:
