@@ -14,6 +14,7 @@ import logging
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -147,6 +148,16 @@ def select_keyframes(
     return out
 
 
+@runtime_checkable
+class ScanFilter(Protocol):
+    """`keep(stamp_ns, pose, index)` for `sync.posed_scans`: True for the scans that become
+    keyframes, asked before a cloud is decoded; `retract()` takes back the last one kept when its
+    cloud decodes empty or not at all."""
+
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int, /) -> bool: ...
+    def retract(self) -> None: ...
+
+
 class KeyframeFilter:
     """A keyframer as the keep filter of `sync.posed_scans`: keyframing before decoding, so the
     clouds between keyframes are never decoded; a kept cloud that decodes empty is retracted."""
@@ -155,7 +166,7 @@ class KeyframeFilter:
         self.keyframer = keyframer
         self.asked = 0  # clouds offered (placed on their pose)
 
-    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool:
+    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int, /) -> bool:
         self.asked += 1
         return self.keyframer.accept(stamp_ns, pose, index) is not None
 

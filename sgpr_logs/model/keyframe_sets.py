@@ -123,10 +123,11 @@ def keyframe_set_from_log(
 
     path = Path(path)
     the_log = open_log(path, ReadOptions(**(read or {})))
-    keyframer = Keyframer(KeyframeConfig(distance_m=keyframe_distance_m))
+    # Keyframing before decoding: the clouds between keyframes are never decoded.
+    keep = KeyframeFilter(Keyframer(KeyframeConfig(distance_m=keyframe_distance_m)))
     stamps, positions, graphs = [], [], []
     try:
-        for ps in posed_scans(the_log, KeyframeFilter(keyframer)):
+        for ps in posed_scans(the_log, keep):
             if ps.gt_pose is None:
                 raise PoseError(
                     "training needs ground-truth poses", path=path, option="--gt-topic or --gt-file"
@@ -137,9 +138,7 @@ def keyframe_set_from_log(
             if on_keyframe is not None:
                 on_keyframe(len(graphs))
     finally:
-        close = getattr(the_log, "close", None)
-        if close is not None:
-            close()
+        the_log.close()
     return KeyframeSet(
         path.stem, np.asarray(stamps, dtype=np.int64), np.asarray(positions).reshape(-1, 3), graphs
     )

@@ -6,11 +6,10 @@ import logging
 from collections import deque
 from collections.abc import Callable, Iterator
 from functools import partial
-from typing import TYPE_CHECKING, Protocol
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from sgpr_logs.errors import CloudError
+from sgpr_logs.keyframes import ScanFilter
 from sgpr_logs.records import PosedScan, PoseSample, Scan
 from sgpr_logs.sync.sources import CloudHead, PoseInputs
 
@@ -29,7 +28,7 @@ PENDING_SECONDS = 2.0
 class _Placer:
     """Gives clouds their pose as they are released, counting what it skips."""
 
-    def __init__(self, log_: Log, inputs: PoseInputs, keep: KeepFilter | None) -> None:
+    def __init__(self, log_: Log, inputs: PoseInputs, keep: ScanFilter | None) -> None:
         self.log_, self.inputs, self.keep = log_, inputs, keep
         self.skipped_pose = self.skipped_empty = self.missing_gt = self.posed = 0
         self.clouds = self.yielded = 0
@@ -112,16 +111,7 @@ class _Placer:
             )
 
 
-class KeepFilter(Protocol):
-    """Which placed clouds to decode (a keyframe filter), asked before their points are decoded."""
-
-    def __call__(self, stamp_ns: int, pose: np.ndarray, index: int) -> bool: ...
-
-    def retract(self) -> None:
-        """Take back the cloud just kept: it decoded empty or not at all."""
-
-
-def posed_scans(log_: Log, keep: KeepFilter | None = None) -> Iterator[PosedScan]:
+def posed_scans(log_: Log, keep: ScanFilter | None = None) -> Iterator[PosedScan]:
     """Scans with `pose` = T_fixed_lidar (fixed frame of the pose role) and `gt_pose` =
     T_world_lidar of the ground truth (or None). Scans without a pose, and empty clouds, are
     skipped with a warning.
