@@ -75,3 +75,7 @@ class ConfigError(SgprError):
 
 class ModelError(SgprError):
     """Weights cannot be loaded or do not fit the network."""
+
+
+class ResultsError(SgprError):
+    """A results folder is not one, is incomplete, or holds a damaged file."""

@@ -364,3 +364,28 @@ def write_loops_mcap(
             None if input_mcap is None else Path(input_mcap),
         )
     return Path(path)
+
+
+def write_trajectories_mcap(
+    path: str | Path,
+    *,
+    frame_id: str,
+    stamps_ns: np.ndarray,
+    trajectories: dict[str, np.ndarray],
+    metadata: dict[str, str],
+) -> Path:
+    """Keyframe trajectories (topic: (N, 4, 4) poses) as `foxglove.PosesInFrame` channels, one
+    message each at the first keyframe stamp like `/sgpr/keyframe_poses` (used by `optimize`)."""
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    schemas = {topic: ("foxglove.PosesInFrame", foxglove_schema("PosesInFrame")) for topic in trajectories}
+    messages = (
+        (
+            int(stamps[0]),
+            topic,
+            _dumps({"timestamp": _time(stamps[0]), "frame_id": frame_id, "poses": [_pose(T) for T in poses]}),
+        )
+        for topic, poses in trajectories.items()
+    )
+    with atomic_write(path, "wb") as f:
+        _write(f, messages, schemas, {k: str(v) for k, v in metadata.items()}, None)
+    return Path(path)
