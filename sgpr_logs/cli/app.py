@@ -54,6 +54,7 @@ def _register_commands() -> None:
         graph_commands,
         info_command,
         model_commands,
+        optimize_command,
         simulate_command,
     )
 

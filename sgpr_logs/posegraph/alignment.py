@@ -7,7 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+def umeyama(
+    source: np.ndarray, target: np.ndarray, with_scale: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
     """R (3, 3), t (3,) and scale c minimising sum |target - (c R source + t)|^2 over (N, 3) points."""
     x = np.asarray(source, dtype=np.float64).reshape(-1, 3)
     y = np.asarray(target, dtype=np.float64).reshape(-1, 3)

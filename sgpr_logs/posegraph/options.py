@@ -30,16 +30,21 @@ METHODS = ("gnc", "cauchy", "huber", "dcs", "none")
 class OptimizeOptions:
     method: str = "gnc"
     inlier_probability: float = 0.99  # chi2 quantile (6 dof) of a loop's whitened error
-    max_iterations: int = 100  # GNC outer steps (GTSAM's default), or Levenberg-Marquardt iterations of the kernels
+    max_iterations: int = (
+        100  # GNC outer steps (GTSAM's default), or Levenberg-Marquardt iterations of the kernels
+    )
     kept_weight: float = 0.5  # a kernel's weight at the solution from which a loop counts as kept
     frame_id: str | None = None  # the trajectory channel's frame (default: loops.mcap's, else odom)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-            raise ConfigError(f"unknown method {self.method!r}, one of {', '.join(METHODS)}", option="--method")
+            raise ConfigError(
+                f"unknown method {self.method!r}, one of {', '.join(METHODS)}", option="--method"
+            )
         if not 0.0 < self.inlier_probability < 1.0:
             raise ConfigError(
-                f"inlier probability {self.inlier_probability} is not in (0, 1)", option="--inlier-probability"
+                f"inlier probability {self.inlier_probability} is not in (0, 1)",
+                option="--inlier-probability",
             )
         if self.max_iterations < 1:
             raise ConfigError("at least one iteration", option="--max-iterations")

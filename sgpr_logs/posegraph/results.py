@@ -177,7 +177,9 @@ def _write(folder: Path, g: ResultsGraph, s: Solution, loops: pd.DataFrame, summ
     formats = {c: "%.6f" for c in LOOP_COLUMNS if c.endswith(("_m", "_deg"))}
     formats.update(score="%.9f", weight="%.6f", chi2_before="%.6f", chi2_after="%.6f")
     return [
-        write_tum(folder / "trajectory.tum", g.stamps_ns, np.hstack([t, q]), "optimised keyframe poses of the LiDAR"),
+        write_tum(
+            folder / "trajectory.tum", g.stamps_ns, np.hstack([t, q]), "optimised keyframe poses of the LiDAR"
+        ),
         write_text_atomic(folder / "trajectory_kitti.txt", _kitti_text(s.poses)),
         write_trajectories_mcap(
             folder / "trajectory.mcap",
@@ -211,11 +213,19 @@ def optimize_results(
     if g.gt_poses is not None:
         before, after = _rounded(ate_rmse(g.poses, g.gt_poses)), _rounded(ate_rmse(s.poses, g.gt_poses))
     summary = _summary(g, o, loops, before, after, s.seconds)
-    log.info("optimised %d keyframes, %d loops (%d rejected) in %.2f s", len(g.poses), len(loops), summary["rejected"], s.seconds)
+    log.info(
+        "optimised %d keyframes, %d loops (%d rejected) in %.2f s",
+        len(g.poses),
+        len(loops),
+        summary["rejected"],
+        s.seconds,
+    )
     files: list[Path] = []
     if write:
         manifest = read_manifest(g.folder) or {}
-        extra = {k: v for k, v in manifest.items() if k not in ("format", "version", "kind", "complete", "files")}
+        extra = {
+            k: v for k, v in manifest.items() if k not in ("format", "version", "kind", "complete", "files")
+        }
         extra[FOLDER] = {"method": o.method, "kept": summary["kept"], "rejected": summary["rejected"]}
         with stage_results(g.folder, "detect", [], "RESULTS_DIR") as staged:
             staged.keep_from_final(lambda f: not f.startswith(f"{FOLDER}/"))

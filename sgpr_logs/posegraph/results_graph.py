@@ -54,7 +54,9 @@ def _manifest_sizes(d: Path) -> dict[str, int]:
     from sgpr_logs.writers.results_dir import read_manifest, unit_kind
 
     if not d.is_dir():
-        raise ResultsError("not found or not a folder", path=d, option="RESULTS_DIR written by `sgpr-logs detect`")
+        raise ResultsError(
+            "not found or not a folder", path=d, option="RESULTS_DIR written by `sgpr-logs detect`"
+        )
     if unit_kind(d) != "detect":
         raise ResultsError(
             "not a results folder of `sgpr-logs detect` (no manifest.json of one)",
@@ -111,11 +113,15 @@ def _edges(path: Path, n: int):
             raise ResultsError(f"edge {e.i} -> {e.j} holds a non-finite number", path=path, option=REDO)
         if np.linalg.eigvalsh(e.information).min() <= 0:
             raise ResultsError(
-                f"edge {e.i} -> {e.j}: its information matrix is not positive definite", path=path, option=REDO
+                f"edge {e.i} -> {e.j}: its information matrix is not positive definite",
+                path=path,
+                option=REDO,
             )
     odometry = edges[: max(n - 1, 0)]
     if any((e.i, e.j) != (k, k + 1) for k, e in enumerate(odometry)) or len(odometry) < n - 1:
-        raise ResultsError("the first edges are not the odometry i -> i+1 of every keyframe", path=path, option=REDO)
+        raise ResultsError(
+            "the first edges are not the odometry i -> i+1 of every keyframe", path=path, option=REDO
+        )
     return poses, odometry, edges[len(odometry) :]
 
 

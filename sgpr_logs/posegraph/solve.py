@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from sgpr_logs.errors import ConfigError
 from sgpr_logs.posegraph.options import OptimizeOptions
 from sgpr_logs.posegraph.results_graph import Edge
 from sgpr_logs.transforms import invert, rotation_angle_deg
@@ -63,6 +64,18 @@ def _residuals(poses: np.ndarray, loops: list[Edge]) -> tuple[np.ndarray, np.nda
     return t, r
 
 
+def import_gtsam() -> Any:
+    """gtsam, imported only when a graph is solved (`import sgpr_logs` never needs it)."""
+    try:
+        import gtsam
+    except ImportError as exc:
+        raise ConfigError(
+            f"optimize needs GTSAM's Python package, which does not import ({exc})",
+            option="pip install 'gtsam>=4.2,<5'",
+        ) from exc
+    return gtsam
+
+
 def _kernel(gtsam: Any, options: OptimizeOptions, width: float) -> Any:
     est = gtsam.noiseModel.mEstimator
     if options.method == "cauchy":
@@ -85,14 +98,17 @@ def _poses(values: Any, n: int) -> np.ndarray:
 
 def solve(poses: np.ndarray, odometry: list[Edge], loops: list[Edge], options: OptimizeOptions) -> Solution:
     """Optimise from the odometry poses; known inliers are the prior and the odometry."""
-    import gtsam
     from scipy.stats import chi2
+
+    gtsam = import_gtsam()
 
     started = time.perf_counter()
     n = len(poses)
     width = float(np.sqrt(chi2.ppf(options.inlier_probability, LOOP_DOF)))
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)))
+    graph.add(
+        gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA))
+    )
     for e in odometry:
         noise = gtsam.noiseModel.Gaussian.Information(g2o_to_gtsam_information(e.information))
         graph.add(gtsam.BetweenFactorPose3(e.i, e.j, gtsam.Pose3(e.T_ij), noise))
