@@ -1,4 +1,4 @@
-"""Absolute trajectory error as `evo_ape tum ref.tum est.tum --align` reports it: the estimate is
+"""Absolute trajectory error as `evo_ape tum ref.tum est.tum -a` (align) reports it: the estimate is
 moved onto the reference by the least-squares rigid motion of its positions (Umeyama 1991, no
 scale, evo's `umeyama_alignment`), then the RMSE of the position differences is taken."""
 

@@ -6,12 +6,12 @@ rerun replaces `optimized/`, the rest of the folder is kept as it was, the log i
 - `trajectory.tum` and `trajectory_kitti.txt`: the optimised keyframe poses of the LiDAR (TUM
   with keyframes.tum's stamps and digits; KITTI: 12 numbers a line, row-major 3x4, one a keyframe);
   the odometry keyframe trajectory is detect's `keyframes.tum`, beside it, so
-  `evo_ape tum keyframes_gt.tum optimized/trajectory.tum --align` compares them directly;
+  `evo_ape tum keyframes_gt.tum optimized/trajectory.tum -a` compares them directly;
 - `trajectory.mcap`: `/sgpr/optimized_poses` and `/sgpr/odometry_poses` (`foxglove.PosesInFrame`);
 - `loops.csv`: every accepted loop, kept or rejected, with its weight and residuals (see LOOP_COLUMNS);
 - `summary.json`: options, counts, the rejected loops and, with ground truth, the ATE before/after.
 A folder without accepted loops is optimised too (the result is the odometry, the summary says
-so): `detect --optimize` over many drives should not fail on one that never revisits a place.
+so): a detect that optimises too, over many drives, should not fail on one that never revisits a place.
 """
 
 from __future__ import annotations
