@@ -42,7 +42,9 @@ def simulated_drive(
     s = d.pose_s[d.scan_index]
     keep = np.unique(np.searchsorted(s, np.arange(0.0, s[-1], keyframe_m)))
     p = d.scan_index[keep]
-    return Drive(d.pose_stamps_ns[p], d.T_map_base[p] @ T_BASE_LIDAR, d.T_odom_base[p] @ T_BASE_LIDAR, s[keep])
+    return Drive(
+        d.pose_stamps_ns[p], d.T_map_base[p] @ T_BASE_LIDAR, d.T_odom_base[p] @ T_BASE_LIDAR, s[keep]
+    )
 
 
 def odometry_edges(drive: Drive) -> list[Edge]:
@@ -50,7 +52,9 @@ def odometry_edges(drive: Drive) -> list[Edge]:
     return [Edge(k, k + 1, rel[k], ODOMETRY_INFORMATION) for k in range(len(rel))]
 
 
-def true_loop_pairs(drive: Drive, min_gap_s: float = 30.0, radius_m: float = 3.0, every: int = 5) -> list[tuple[int, int]]:
+def true_loop_pairs(
+    drive: Drive, min_gap_s: float = 30.0, radius_m: float = 3.0, every: int = 5
+) -> list[tuple[int, int]]:
     """(query, match): for every `every`-th revisiting keyframe, its nearest earlier keyframe at
     least `min_gap_s` back within `radius_m` (planar, ground truth)."""
     xy = drive.gt[:, :2, 3]
@@ -76,7 +80,9 @@ def _noise(rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> np.nda
 def true_loops(drive: Drive, pairs, rng: np.random.Generator, sigma_m=0.05, sigma_deg=0.2) -> list[Edge]:
     """Loop edges with the true relative pose and registration-sized noise."""
     return [
-        Edge(q, m, relative_pose(drive.gt[q], drive.gt[m]) @ _noise(rng, sigma_m, sigma_deg), LOOP_INFORMATION)
+        Edge(
+            q, m, relative_pose(drive.gt[q], drive.gt[m]) @ _noise(rng, sigma_m, sigma_deg), LOOP_INFORMATION
+        )
         for q, m in pairs
     ]
 
@@ -138,7 +144,20 @@ def write_results_folder(
     for e in loops:
         lt, lq = poses_to_tq(e.T_ij[None])
         rows.append(
-            [e.i, drive.stamps_ns[e.i], e.j, drive.stamps_ns[e.j], 0.9, True, *lt[0], *lq[0], 8, 0.1, 0, "accepted"]
+            [
+                e.i,
+                drive.stamps_ns[e.i],
+                e.j,
+                drive.stamps_ns[e.j],
+                0.9,
+                True,
+                *lt[0],
+                *lq[0],
+                8,
+                0.1,
+                0,
+                "accepted",
+            ]
         )
     cands = pd.DataFrame(rows, columns=CANDIDATE_COLUMNS)
     cands["inliers"] = cands["inliers"].astype("Int64")

@@ -52,7 +52,11 @@ def folder(tmp_path_factory):
     loops = true_loops(drive, true_loop_pairs(drive, every=4), rng)
     odo, loop = _spd(rng, np.r_[[100.0] * 3, [1000.0] * 3]), _spd(rng, np.r_[[10.0] * 3, [100.0] * 3])
     out = write_results_folder(
-        tmp_path_factory.mktemp("g2o") / "drive.sgpr", drive, loops, odometry_information=odo, loop_information=loop
+        tmp_path_factory.mktemp("g2o") / "drive.sgpr",
+        drive,
+        loops,
+        odometry_information=odo,
+        loop_information=loop,
     )
     return out, len(loops)
 
