@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from sgpr_logs.posegraph.results_graph import Edge
 from sgpr_logs.simulation import DriveConfig, SimConfig, build_world
 from sgpr_logs.simulation.simulator import T_BASE_LIDAR
-from sgpr_logs.transforms import invert, poses_to_tq, relative_pose
+from sgpr_logs.transforms import poses_to_tq, relative_pose
 from sgpr_logs.writers.g2o import LOOP_INFORMATION, ODOMETRY_INFORMATION
 
 
@@ -103,11 +103,6 @@ def wrong_loops(drive: Drive, count: int, rng: np.random.Generator, min_apart_m:
         T[:2, 3] = rng.uniform(-3.0, 3.0, 2)
         out.append(Edge(q, m, T, LOOP_INFORMATION))
     return out
-
-
-def ground_truth_odometry_frame(drive: Drive) -> np.ndarray:
-    """The ground truth in the odometry's frame at the first keyframe (for residual checks)."""
-    return drive.odom[0] @ invert(drive.gt[0]) @ drive.gt
 
 
 def write_results_folder(

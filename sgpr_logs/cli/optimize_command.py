@@ -48,27 +48,27 @@ def optimize(
         str,
         typer.Option(
             "--method",
-            help=f"Robust method: {', '.join(METHODS)} (default {_D.method}: graduated non-convexity "
-            "with truncated least squares; none keeps every loop).",
+            help=f"Robust method: {', '.join(METHODS)} (gnc: graduated non-convexity with truncated "
+            "least squares; none: every loop kept).",
         ),
     ] = _D.method,
     inlier_probability: Annotated[
         float,
         typer.Option(
             "--inlier-probability",
-            help=f"chi2 quantile (6 dof) of a loop's whitened error below which it is an inlier "
-            f"(default {_D.inlier_probability}).",
+            help="chi2 quantile (6 dof) of a loop's whitened error below which it is an inlier "
+            "(all methods).",
         ),
     ] = _D.inlier_probability,
     max_iterations: Annotated[
         int,
-        typer.Option("--max-iterations", help=f"GNC steps or LM iterations (default {_D.max_iterations})."),
+        typer.Option("--max-iterations", help="GNC steps or LM iterations."),
     ] = _D.max_iterations,
     kept_weight: Annotated[
         float,
         typer.Option(
             "--kept-weight",
-            help=f"A kernel's weight from which a loop counts as kept (default {_D.kept_weight}).",
+            help="A kernel's weight from which a loop counts as kept.",
         ),
     ] = _D.kept_weight,
     frame_id: Annotated[
