@@ -17,6 +17,7 @@ so): a detect that optimises too, over many drives, should not fail on one that 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,7 +187,11 @@ def _write(folder: Path, g: ResultsGraph, s: Solution, loops: pd.DataFrame, summ
             frame_id=g.frame_id,
             stamps_ns=g.stamps_ns,
             trajectories={TOPIC_OPTIMIZED: s.poses, TOPIC_ODOMETRY: g.poses},
-            metadata={"options": str(summary["options"]), "frame_id": g.frame_id},
+            metadata={
+                "options": json.dumps(summary["options"], sort_keys=True),
+                "versions": json.dumps(summary["versions"], sort_keys=True),
+                "frame_id": g.frame_id,
+            },
         ),
         write_csv(folder / "loops.csv", loops, formats),
         write_json(folder / "summary.json", summary),
