@@ -15,14 +15,17 @@ from sgpr_logs.registration import (
     RegistrationOptions,
     VerificationClouds,
     build_cloud,
-    from_g2o_information,
     prepare,
     register_pairs,
     register_prepared,
+)
+from sgpr_logs.writers.g2o import (
+    from_g2o_information,
+    read_g2o,
     to_g2o_information,
     to_gtsam_information,
+    write_g2o,
 )
-from sgpr_logs.writers.g2o import read_g2o, write_g2o
 
 PACKAGE = Path(__file__).resolve().parents[1] / "sgpr_logs"
 

@@ -1,6 +1,6 @@
 """Registration building blocks of loop verification: per-keyframe verification clouds in bounded
 memory (`clouds`), GICP refinement of the node RANSAC's pose with fit measures and an information
-matrix (`register`), and the block orders of g2o and GTSAM (`information`). small_gicp is imported
+matrix (`register`). small_gicp is imported
 only inside this package."""
 
 from sgpr_logs.registration.clouds import (
@@ -9,11 +9,6 @@ from sgpr_logs.registration.clouds import (
     VerificationClouds,
     build_cloud,
     prepare,
-)
-from sgpr_logs.registration.information import (
-    from_g2o_information,
-    to_g2o_information,
-    to_gtsam_information,
 )
 from sgpr_logs.registration.options import RegistrationOptions
 from sgpr_logs.registration.register import Registration, register_pairs, register_prepared
@@ -25,10 +20,7 @@ __all__ = [
     "RegistrationOptions",
     "VerificationClouds",
     "build_cloud",
-    "from_g2o_information",
     "prepare",
     "register_pairs",
     "register_prepared",
-    "to_g2o_information",
-    "to_gtsam_information",
 ]
