@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +20,9 @@ from sgpr_logs.detector import (
 from sgpr_logs.pipeline import workers
 from sgpr_logs.pipeline.stages import Progress
 from sgpr_logs.transforms import matrices_to_quats
+
+if TYPE_CHECKING:
+    from sgpr_logs.geometry_check import CheckOptions
 
 GEOMETRY_TASK = 64  # queries per task handed to a geometry worker
 GEOMETRY_MIN_PARALLEL = 256  # fewer queries are checked here: forking would cost more than it saves
@@ -94,7 +97,7 @@ def check_rows(rows: Matches, graphs: list, cfg: DetectConfig, progress: Progres
     return ok, pose, inliers, residual
 
 
-def geometry_options(cfg: DetectConfig) -> dict[str, Any]:
+def geometry_options(cfg: DetectConfig) -> CheckOptions:
     """The geometric check's keyword options from a config (`geometry_check.estimate_relative_pose(s)`)."""
     return {
         "mode": cfg.verification.mode,
