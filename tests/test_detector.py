@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sgpr_logs.config import DetectConfig
+from sgpr_logs.config import resolve_config
 from sgpr_logs.detector import (
     STATUS_ACCEPTED,
     STATUS_BELOW_THRESHOLD,
@@ -45,8 +45,8 @@ class MatrixModel:
 
 def _detect(scores: np.ndarray, stamps: np.ndarray, travelled: np.ndarray, **options):
     """(all top-k matches, decided candidate rows) the pipeline finds for a full score matrix."""
-    options = {"top_k": 1, "geometry_check": False, "verify_top_k": 0, **options}
-    cfg = DetectConfig(**options)
+    options = {"top_k": 1, "verification": {"enabled": False}, "verify_top_k": 0, **options}
+    cfg = resolve_config(None, options)
     model = MatrixModel(scores)
     E = model.embed_graphs(range(len(scores)))
     matches = retrieval.search(model, E, stamps, travelled, cfg)
