@@ -196,7 +196,7 @@ def main() -> None:
     lengths = [float(v) for v in args.lengths.split(",")] if args.lengths else [span / 2, span]
     opts: dict = {"weights": args.weights or default_weights()}
     if args.keyframe_distance:
-        opts["keyframe_distance_m"] = args.keyframe_distance
+        opts["keyframes.distance_m"] = args.keyframe_distance
     if args.workers is not None:
         opts["workers"] = args.workers
     print(f"options: {opts}")
