@@ -150,7 +150,7 @@ def write_outputs(out_dir: Path, run: Run) -> list[Path]:
             T = relative_pose(poses[q], poses[m])
         loops.append((int(q), int(m), T))
     files.append(write_g2o(out_dir / "posegraph.g2o", poses, loops))
-    if cfg.write_mcap or run.input_mcap is not None:
+    if cfg.outputs.write_mcap or run.input_mcap is not None:
         from sgpr_logs.writers.mcap_channels import write_loops_mcap
 
         assert run.model is not None  # loaded by the first stage
@@ -158,7 +158,7 @@ def write_outputs(out_dir: Path, run: Run) -> list[Path]:
             "config": config_text,
             "versions": json.dumps(versions(), sort_keys=True),
             "input": printable(run.path),
-            "model": str(run.model.source or cfg.weights or "default"),
+            "model": str(run.model.source or cfg.model.weights or "default"),
             "frame_id": fixed_frame,
         }
         common: dict[str, Any] = dict(
@@ -170,7 +170,7 @@ def write_outputs(out_dir: Path, run: Run) -> list[Path]:
             metadata=metadata,
             summary=run.evaluation,
         )
-        if cfg.write_mcap:
+        if cfg.outputs.write_mcap:
             files.append(write_loops_mcap(out_dir / "loops.mcap", **common))
         if run.input_mcap is not None:
             files.append(

@@ -9,11 +9,11 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, cast, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, cast, runtime_checkable
 
 import numpy as np
 
-from sgpr_logs.config import DetectConfig
+from sgpr_logs.config import DetectConfig, GraphConfig, ReadOptions
 from sgpr_logs.keyframes import ScanFilter
 from sgpr_logs.records import NodeGraph, PosedScan
 
@@ -22,7 +22,6 @@ if TYPE_CHECKING:
     from sgpr_logs.reader.containers import TopicInfo
     from sgpr_logs.reader.log import Log
     from sgpr_logs.reader.topic_roles import TopicRoles
-    from sgpr_logs.semantic_graph import GraphConfig
 
 EMBED_BATCH = 256
 STAGES = ("model", "read", "keyframes", "graphs", "embed", "score", "geometry", "write", "evaluate")
@@ -82,11 +81,10 @@ class PlaceModel(Protocol):
 # -- the stages of other modules (the defaults of `Stages`) --------------------------------------
 
 
-def open_log(path: Path, read: dict[str, Any]) -> ScanLog:
-    from sgpr_logs.reader import ReadOptions
+def open_log(path: Path, read: ReadOptions) -> ScanLog:
     from sgpr_logs.reader import open_log as open_reader_log
 
-    return open_reader_log(path, ReadOptions(**read))
+    return open_reader_log(path, read)
 
 
 def posed_scans(log_: ScanLog, keep: ScanFilter) -> Iterator[PosedScan]:
@@ -99,22 +97,15 @@ def posed_scans(log_: ScanLog, keep: ScanFilter) -> Iterator[PosedScan]:
 
 def keyframe_filter(cfg: DetectConfig) -> ScanFilter:
     """The keyframer of `cfg`'s spacing as a `ScanFilter`."""
-    from sgpr_logs.keyframes import KeyframeConfig, KeyframeFilter, Keyframer
+    from sgpr_logs.keyframes import KeyframeFilter, Keyframer
 
-    wanted = {
-        "distance_m": cfg.keyframe_distance_m,
-        "angle_deg": cfg.keyframe_angle_deg,
-        "time_s": cfg.keyframe_time_s,
-    }
-    kwargs = {k: v for k, v in wanted.items() if v is not None}
-    return KeyframeFilter(Keyframer(KeyframeConfig(**kwargs)))
+    return KeyframeFilter(Keyframer(cfg.keyframes))
 
 
 def graph_builder(cfg: DetectConfig) -> GraphBuilder:
     from sgpr_logs.label_maps import LabelMap
-    from sgpr_logs.semantic_graph import GraphConfig
 
-    return SemanticGraphBuilder(GraphConfig(), LabelMap.resolve(cfg.label_map))
+    return SemanticGraphBuilder(cfg.graph, LabelMap.resolve(cfg.graph.label_map))
 
 
 @dataclass(frozen=True)
@@ -134,7 +125,7 @@ class SemanticGraphBuilder:
 def load_model(cfg: DetectConfig) -> PlaceModel:
     from sgpr_logs.model import SGPRModel
 
-    return SGPRModel.load(cfg.weights)
+    return SGPRModel.load(cfg.model.weights)
 
 
 @dataclass
@@ -142,7 +133,7 @@ class Stages:
     """The other modules' entry points the pipeline calls; tests replace them with fakes that
     satisfy the same protocols."""
 
-    open_log: Callable[[Path, dict[str, Any]], ScanLog] = open_log
+    open_log: Callable[[Path, ReadOptions], ScanLog] = open_log
     posed_scans: Callable[[ScanLog, ScanFilter], Iterator[PosedScan]] = posed_scans
     keyframer: Callable[[DetectConfig], ScanFilter] = keyframe_filter
     build_graph: Callable[[DetectConfig], GraphBuilder] = graph_builder
