@@ -42,6 +42,14 @@ def simulate_command(
         float, typer.Option("--label-noise", help="Share of points mislabelled (0..1).")
     ] = 0.0,
     change_share: Annotated[float, typer.Option("--change-share", help="Parked vehicles that change.")] = 0.3,
+    aliasing: Annotated[
+        float,
+        typer.Option(
+            "--aliasing",
+            help="Share of blocks (0..1) that repeat a layout: look-alike streets. Up to 0.25 they copy "
+            "other blocks of the town; beyond, designs of a fixed library shared by all towns.",
+        ),
+    ] = 0.25,
     loop_blocks: Annotated[
         str, typer.Option("--loop-blocks", help="Revisited loop size in blocks, WxH.")
     ] = "1x1",
@@ -90,7 +98,13 @@ def simulate_command(
     cfg = SimConfig(
         seed=seed,
         town_seed=town_seed,
-        town=replace(TownConfig(), change_share=change_share, block_min_m=bmin, block_max_m=bmax),
+        town=replace(
+            TownConfig(),
+            change_share=change_share,
+            block_min_m=bmin,
+            block_max_m=bmax,
+            repeated_block_share=aliasing,
+        ),
         lidar=LidarConfig(
             beams=beams,
             columns=columns,

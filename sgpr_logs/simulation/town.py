@@ -3,16 +3,20 @@
 class. Layout numbers follow ordinary streets: 6-7 m carriageways, 2.2 m parking lanes, 2-3.5 m
 sidewalks, cars 4-5 m long every 5-7 m, street trees every 8-16 m, light poles every 25-45 m.
 
-Some blocks reuse another block's layout seed, so similar-looking places exist (hard negatives)."""
+Some blocks repeat another block's layout, so similar-looking places exist (hard negatives): up
+to a quarter of the blocks copy the layout seed of another block of the same town (the towns the
+shipped model was trained on), and repeats beyond that share are designs of a small fixed library
+(`block_library.py`) that recur within and across towns with the same footprints and furniture."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from sgpr_logs.errors import ConfigError
 from sgpr_logs.simulation import scene as sc
+from sgpr_logs.simulation.block_library import LIBRARY
 from sgpr_logs.simulation.scene import Scene
 from sgpr_logs.simulation.town_blocks import (
     Side,
@@ -29,6 +33,9 @@ BLOCK_STYLES = ("residential", "commercial", "park", "industrial")
 MIN_BLOCK_M = 20.0
 MAX_BLOCK_M = 300.0  # 7 x 6 streets of 300 m blocks: a 2 x 1.7 km town, about 55 M raster cells
 MAX_RASTER_CELLS = 80e6
+# Repeats up to this share of the blocks copy a block of the same town (as every town did before
+# the library existed, so default towns are unchanged); beyond it they take a library design.
+TOWN_COPY_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -40,13 +47,18 @@ class TownConfig:
     block_min_m: float = 70.0
     block_max_m: float = 125.0
     style_weights: tuple[float, float, float, float] = (0.5, 0.25, 0.1, 0.15)
-    repeated_block_share: float = 0.25  # blocks that copy another block's layout seed
+    repeated_block_share: float = 0.25  # blocks that repeat a layout (`simulate --aliasing`)
     parked_occupancy: tuple[float, float] = (0.5, 0.9)
     change_share: float = 0.3  # parked vehicles that appear, vanish or move during the drive
     raster_resolution_m: float = 0.25
     margin_m: float = 90.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.repeated_block_share <= 1.0:
+            raise ConfigError(
+                f"repeated block share {self.repeated_block_share:g} is not a share in 0..1",
+                option="--aliasing",
+            )
         # Bounded up front: the ground raster grows with the square of the town's extent.
         if not MIN_BLOCK_M <= self.block_min_m <= self.block_max_m <= MAX_BLOCK_M:
             raise ConfigError(
@@ -100,6 +112,15 @@ class Town:
     streets_y: list[Street]
     block_styles: np.ndarray  # (nx-1, ny-1) index into BLOCK_STYLES
     block_templates: np.ndarray  # (nx-1, ny-1) layout seed used
+    block_designs: np.ndarray  # (nx-1, ny-1) index into block_library.LIBRARY, -1: none
+
+    @property
+    def repeated_share(self) -> float:
+        """Share of blocks that repeat a layout: library designs, and town blocks beyond the first
+        with their layout seed."""
+        lib = self.block_designs >= 0
+        own = self.block_templates[~lib]
+        return float((lib.sum() + own.size - np.unique(own).size) / self.block_designs.size)
 
 
 def _street(rng: np.random.Generator, axis: int, coord: float, cfg: TownConfig) -> Street:
@@ -134,11 +155,23 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
         len(BLOCK_STYLES), size=(nbx, nby), p=np.array(cfg.style_weights) / sum(cfg.style_weights)
     )
     templates = rng.integers(0, 2**31, size=(nbx, nby))
+    designs = np.full((nbx, nby), -1)
+    lib_rng = np.random.default_rng([seed, 102])  # its own stream: default towns stay as they were
     flat = [(i, j) for i in range(nbx) for j in range(nby)]
+    copied_from: dict[tuple[int, int], tuple[int, int]] = {}
     for i, j in flat:
-        if rng.random() < cfg.repeated_block_share:
+        u = rng.random()
+        if u < min(cfg.repeated_block_share, TOWN_COPY_SHARE):
             oi, oj = flat[rng.integers(len(flat))]
-            styles[i, j], templates[i, j] = styles[oi, oj], templates[oi, oj]
+            styles[i, j], templates[i, j], designs[i, j] = styles[oi, oj], templates[oi, oj], designs[oi, oj]
+            copied_from[i, j] = (oi, oj)
+        elif u < cfg.repeated_block_share:
+            designs[i, j] = lib_rng.integers(len(LIBRARY))
+            styles[i, j] = LIBRARY[designs[i, j]].style
+            templates[i, j] = LIBRARY[designs[i, j]].layout_seed
+    for (i, j), src in copied_from.items():  # a copy of a block that later took a design builds it
+        if designs[src] >= 0:
+            designs[i, j], styles[i, j], templates[i, j] = designs[src], styles[src], templates[src]
 
     # Outside the street grid: open land with scattered trees.
     for _ in range(int((hi - lo).prod() / 2500)):
@@ -149,6 +182,10 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
 
     for i, j in flat:
         brng = np.random.default_rng([int(templates[i, j]), 7])
+        design = LIBRARY[designs[i, j]] if designs[i, j] >= 0 else None
+        # A library design lays out each side from its own stream, so a block of another size keeps
+        # the same footprints from each corner; town copies draw all sides from one stream.
+        side_rngs = [np.random.default_rng([design.layout_seed, 7, k]) if design else brng for k in range(4)]
         x0, x1 = xs[i] + sx[i].outer, xs[i + 1] - sx[i + 1].outer
         y0, y1 = ys[j] + sy[j].outer, ys[j + 1] - sy[j + 1].outer
         sides = block_sides(x0, y0, x1, y1, sx[i], sx[i + 1], sy[j], sy[j + 1])
@@ -171,15 +208,18 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
                 if k % 2:  # east/west sides skip the corners taken by the south/north sides
                     cut = min(16.0, 0.3 * s.length)
                     s = Side(s.origin + s.along * cut, s.along, s.inward, s.length - 2 * cut, s.street)
-                drives.append(fill(b, painter, brng, s, depth_max) if s.length > 12 else [])
+                drives.append(fill(b, painter, side_rngs[k], s, depth_max) if s.length > 12 else [])
                 sides[k] = s
             if style == "residential":  # back gardens
                 for _ in range(brng.integers(1, 5)):
                     mx, my = min(15.0, (x1 - x0) / 2), min(15.0, (y1 - y0) / 2)
                     b.tree(brng, float(brng.uniform(x0 + mx, x1 - mx)), float(brng.uniform(y0 + my, y1 - my)))
         for k, s in enumerate(sides):
+            if design is not None:  # the design's tree row and parking; the street's cross-section
+                st = replace(s.street, tree_spacing=design.tree_spacing, occupancy=design.occupancy)
+                s = Side(s.origin, s.along, s.inward, s.length, st)
             if s.length > 4.0:
-                furnish_street_side(b, painter, brng, s, cfg, drives[k])
+                furnish_street_side(b, painter, side_rngs[k], s, cfg, drives[k])
 
     # Sidewalks and verges of every street, then carriageways on top (they cut the sidewalks at
     # intersections), then the driveways painted before stay only where no road overwrote them.
@@ -224,4 +264,4 @@ def build_town(seed: int, cfg: TownConfig | None = None) -> Town:
             )
 
     scene = b.to_scene(painter.raster())
-    return Town(scene, xs, ys, sx, sy, styles, templates)
+    return Town(scene, xs, ys, sx, sy, styles, templates, designs)
