@@ -13,6 +13,7 @@ from sgpr_logs.simulation import (
     DriveConfig,
     LidarConfig,
     SimConfig,
+    TownConfig,
     build_world,
     simulate,
     simulate_scans,
@@ -208,6 +209,8 @@ def test_cli_writes_log_and_preview(tmp_path, capsys):
         ["--town-seed", "-1"],
         ["--occlusion-deg", "400"],
         ["--dropout", "1"],
+        ["--aliasing", "1.5"],
+        ["--aliasing", "-0.1"],
     ],
 )
 def test_cli_bad_options_exit_2(tmp_path, capsys, args):
@@ -232,6 +235,7 @@ def test_cli_defaults_are_library_defaults():
     assert (p["fov_up"].default, p["fov_down"].default) == (lc.fov_up_deg, lc.fov_down_deg)
     assert p["range_noise"].default == lc.range_noise_m and p["dropout"].default == lc.dropout
     assert p["length"].default == dc.length_m and p["speed"].default == dc.speed_mps
+    assert p["aliasing"].default == TownConfig().repeated_block_share
 
 
 def test_sample_log_readme_command_matches_sample_log():
