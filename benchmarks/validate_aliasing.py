@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from sgpr_logs.simulation.town import TownConfig, build_town
 from sgpr_logs.transforms import quats_to_matrices, relative_pose, rotation_angle_deg
 
 REPO = Path(__file__).resolve().parents[1]
@@ -112,6 +113,8 @@ def main() -> None:
         for aliasing in ALIASING:
             for seed in seeds:
                 r = judge(run_one(seed, aliasing, setting))
+                town = build_town(seed, TownConfig(repeated_block_share=aliasing))
+                r["repeated"] = town.repeated_share  # of the whole town, not only the route's blocks
                 rows.append({"setting": setting, "aliasing": aliasing, "seed": seed, **r})
     print(f"measured in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     df = pd.DataFrame(rows)
