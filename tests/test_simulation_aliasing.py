@@ -84,6 +84,15 @@ def test_default_town_is_unchanged():
     )
 
 
+def test_default_block_layouts_are_unchanged():
+    """Styles and layout seeds of the default towns of seeds 0-5 (5 x 5 streets), before the library."""
+    h = hashlib.sha256()
+    for seed in range(6):
+        t = build_town(seed, TownConfig(streets_x=5, streets_y=5))
+        h.update(t.block_templates.astype(np.int64).tobytes() + t.block_styles.astype(np.int64).tobytes())
+    assert h.hexdigest()[:16] == "e633923aea212b5b"
+
+
 @pytest.mark.parametrize("share", [-0.1, 1.5, float("nan")])
 def test_share_outside_0_1_is_a_config_error(share):
     with pytest.raises(ConfigError, match=r"0\.\.1") as exc:
