@@ -86,6 +86,7 @@ def judge(out: Path) -> dict:
         "false_pose_only": int((wrong & (dist <= MAX_DIST_M)).sum()),
         "precision": float((~wrong).mean()) if len(acc) else float("nan"),
         "covered": summary["accepted"].get("revisits_covered"),
+        "revisits": summary["retrieval"]["revisit_queries"],
         "false_dist_m": dist[wrong].tolist(),
         "false_inliers": inl[wrong].tolist(),
         "true_inliers": inl[~wrong].tolist(),
@@ -122,20 +123,23 @@ def main() -> None:
         "setting",
         "aliasing",
         "seed",
+        "repeated",
         "accepted",
         "true",
         "false",
         "false_pose_only",
         "precision",
+        "revisits",
         "covered",
     ]
     print(df[cols].to_string(index=False, float_format=lambda x: f"{x:.3f}"))
     print()
     print(
         "| setting | aliasing | accepted | true | false (pose only) | precision | pooled precision "
-        "| revisits covered | false loops: GT distance m, node inliers | true loops: node inliers |"
+        "| revisit queries | revisits covered | false loops: GT distance m, node inliers "
+        "| true loops: node inliers |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for (setting, aliasing), g in df.groupby(["setting", "aliasing"], sort=False):
         fd = [x for v in g["false_dist_m"] for x in v]
         fi = [x for v in g["false_inliers"] for x in v]
@@ -146,7 +150,8 @@ def main() -> None:
             f"| {setting} | {aliasing:g} | {_spread(g['accepted'].tolist(), '{:.0f}')} "
             f"| {_spread(g['true'].tolist(), '{:.0f}')} | {_spread(g['false'].tolist(), '{:.0f}')} "
             f"({g['false_pose_only'].sum()}) | {_spread(g['precision'].tolist())} | {pooled:.3f} "
-            f"| {_spread(g['covered'].tolist())} | {false_txt} | {_spread(ti, '{:.0f}')} |"
+            f"| {_spread(g['revisits'].tolist(), '{:.0f}')} | {_spread(g['covered'].tolist())} "
+            f"| {false_txt} | {_spread(ti, '{:.0f}')} |"
         )
     print("\n(min / median / max over seeds; false loops pooled over seeds)")
 
