@@ -6,6 +6,8 @@ evaluation 3000-3999, the test seeds in tests/ nor bench_detect's 4242), at alia
 defaults on each and judges the accepted loops against the ground truth in the results:
 
 - a wrong loop: ground-truth distance over 5 m, or the relative pose more than 1 m or 3 degrees off;
+- a false loop is "beside a same-layout block" when its two places each lie within 15 m of two
+  different blocks of one layout (a town copy or a library design);
 - revisits covered: `accepted.revisits_covered` of evaluation/summary.json (share of revisit
   queries with a true accepted loop within 5 m of travel; "true" there is by distance alone).
 
@@ -28,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from sgpr_logs.simulation.town import TownConfig, build_town
+from sgpr_logs.simulation.town import Town, TownConfig, build_town
 from sgpr_logs.transforms import quats_to_matrices, relative_pose, rotation_angle_deg
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,7 +62,25 @@ def run_one(seed: int, aliasing: float, setting: str) -> Path:
     return out
 
 
-def judge(out: Path) -> dict:
+def _blocks_near(town: Town, xy: np.ndarray, within_m: float = 15.0) -> dict[int, tuple[int, int]]:
+    """Layout seed -> block index of the blocks within `within_m` of a point (on their street)."""
+    out = {}
+    for i in range(town.block_templates.shape[0]):
+        for j in range(town.block_templates.shape[1]):
+            dx = xy[0] - np.clip(xy[0], town.xs[i], town.xs[i + 1])
+            dy = xy[1] - np.clip(xy[1], town.ys[j], town.ys[j + 1])
+            if np.hypot(dx, dy) < within_m:
+                out[int(town.block_templates[i, j])] = (i, j)
+    return out
+
+
+def look_alike(town: Town, a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two places lie beside two different blocks of the same layout."""
+    near_a, near_b = _blocks_near(town, a), _blocks_near(town, b)
+    return any(k in near_b and near_b[k] != ij for k, ij in near_a.items())
+
+
+def judge(out: Path, town: Town) -> dict:
     """Accepted loops of one results folder against its ground truth."""
     kf = pd.read_csv(out / "keyframes.csv")
     gt = np.tile(np.eye(4), (len(kf), 1, 1))
@@ -87,6 +107,9 @@ def judge(out: Path) -> dict:
         "precision": float((~wrong).mean()) if len(acc) else float("nan"),
         "covered": summary["accepted"].get("revisits_covered"),
         "revisits": summary["retrieval"]["revisit_queries"],
+        "false_look_alike": sum(
+            look_alike(town, gt[q[k], :2, 3], gt[m[k], :2, 3]) for k in np.flatnonzero(wrong)
+        ),
         "false_dist_m": dist[wrong].tolist(),
         "false_inliers": inl[wrong].tolist(),
         "true_inliers": inl[~wrong].tolist(),
@@ -113,8 +136,8 @@ def main() -> None:
     for setting in settings:
         for aliasing in ALIASING:
             for seed in seeds:
-                r = judge(run_one(seed, aliasing, setting))
                 town = build_town(seed, TownConfig(repeated_block_share=aliasing))
+                r = judge(run_one(seed, aliasing, setting), town)
                 r["repeated"] = town.repeated_share  # of the whole town, not only the route's blocks
                 rows.append({"setting": setting, "aliasing": aliasing, "seed": seed, **r})
     print(f"measured in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
@@ -128,6 +151,7 @@ def main() -> None:
         "true",
         "false",
         "false_pose_only",
+        "false_look_alike",
         "precision",
         "revisits",
         "covered",
@@ -144,7 +168,12 @@ def main() -> None:
         fd = [x for v in g["false_dist_m"] for x in v]
         fi = [x for v in g["false_inliers"] for x in v]
         ti = [x for v in g["true_inliers"] for x in v]
-        false_txt = f"{len(fd)}: {_spread(fd, '{:.1f}')} m; {_spread(fi, '{:.0f}')} inliers" if fd else "none"
+        false_txt = (
+            f"{len(fd)} ({g['false_look_alike'].sum()} beside a same-layout block): "
+            f"{_spread(fd, '{:.0f}')} m; {_spread(fi, '{:.0f}')} inliers"
+            if fd
+            else "none"
+        )
         pooled = g["true"].sum() / max(g["accepted"].sum(), 1)
         print(
             f"| {setting} | {aliasing:g} | {_spread(g['accepted'].tolist(), '{:.0f}')} "
