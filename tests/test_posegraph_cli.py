@@ -155,3 +155,26 @@ def test_bad_inputs_give_one_line(detected: Path, tmp_path: Path) -> None:
     text = g2o.read_text()
     g2o.write_text(text.replace("EDGE_SE3:QUAT 5 6", "EDGE_SE3:QUAT 5 x", 1))  # the same size
     _one_line_error(_cli("optimize", str(damaged)), "posegraph.g2o", "damaged")
+
+
+def test_evaluate_after_optimize_keeps_the_optimized_entry_of_the_manifest(tmp_path):
+    """A command that adds to a results folder carries the others' manifest entries over."""
+    import json
+
+    from sgpr_logs.writers.results_dir import stage_results
+
+    folder = tmp_path / "run.sgpr"
+    with stage_results(folder, "detect", [], "-o") as staged:
+        (staged.path / "a.txt").write_text("a")
+        staged.commit({"optimized": {"method": "gnc"}})
+    with stage_results(folder, "detect", [], "RESULTS_DIR") as staged:
+        staged.keep_from_final(lambda f: True)
+        (staged.path / "evaluation").mkdir()
+        (staged.path / "evaluation" / "s.json").write_text("{}")
+        staged.commit({"evaluated": {"gt_file": None}})
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["optimized"] == {"method": "gnc"} and manifest["evaluated"] == {"gt_file": None}
+    assert set(manifest["files"]) == {"a.txt", "evaluation/s.json"}
+    with stage_results(folder, "detect", [], "-o") as staged:  # a new detect replaces everything
+        staged.commit()
+    assert "optimized" not in json.loads((folder / "manifest.json").read_text())

@@ -206,7 +206,7 @@ def optimize_results(
     results_dir: str | Path, options: OptimizeOptions | None = None, *, write: bool = True
 ) -> OptimizeReport:
     """Optimise the pose graph of a detect results folder and (with `write`) add `optimized/`."""
-    from sgpr_logs.writers.results_dir import read_manifest, stage_results
+    from sgpr_logs.writers.results_dir import stage_results
 
     o = options or OptimizeOptions()
     g = read_results_graph(results_dir)
@@ -227,11 +227,7 @@ def optimize_results(
     )
     files: list[Path] = []
     if write:
-        manifest = read_manifest(g.folder) or {}
-        extra = {
-            k: v for k, v in manifest.items() if k not in ("format", "version", "kind", "complete", "files")
-        }
-        extra[FOLDER] = {"method": o.method, "kept": summary["kept"], "rejected": summary["rejected"]}
+        extra = {FOLDER: {"method": o.method, "kept": summary["kept"], "rejected": summary["rejected"]}}
         with stage_results(g.folder, "detect", [], "RESULTS_DIR") as staged:
             staged.keep_from_final(lambda f: not f.startswith(f"{FOLDER}/"))
             names = _write(staged.path / FOLDER, g, s, loops, summary)

@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 MANIFEST_NAME = "manifest.json"
 # A graphs folder's is hidden and not `.json`: loaders that take every `*.json` there see graphs only.
 MANIFEST_NAMES = {"detect": MANIFEST_NAME, "graphs": ".sgpr-logs-manifest"}
+_MANIFEST_OWN_KEYS = ("format", "version", "kind", "complete", "files")  # written by every commit
 _BOOKKEEPING = (*MANIFEST_NAMES.values(), STAGING_MARKER)
 FORMAT_NAME = "sgpr-logs-results"
 FORMAT_VERSION = 1
@@ -310,6 +311,7 @@ class StagedFolder:
         self.final, self.shown, self.kind, self.option = final, shown, kind, option
         self.path = _new_sibling(final, "tmp")
         self.done = False
+        self.carried: dict[str, Any] = {}  # the old manifest's entries of other commands
         try:
             final.parent.mkdir(parents=True, exist_ok=True)
             remove_stale_siblings(final)
@@ -330,9 +332,13 @@ class StagedFolder:
             self.abort()
 
     def keep_from_final(self, keep: Callable[[str], bool]) -> None:
-        """Hard-link (or copy) the files of the current folder that `keep` names into the new one."""
+        """Hard-link (or copy) the files of the current folder that `keep` names into the new one,
+        and carry its manifest's entries of other commands (`evaluated`, `optimized`, ...) over:
+        a command that adds to a folder keeps what the others recorded there."""
         if not self.final.is_dir():
             return
+        old = read_manifest(self.final) or {}
+        self.carried = {k: v for k, v in old.items() if k not in _MANIFEST_OWN_KEYS}
         nested = {
             p.name for p in self.final.iterdir() if p.is_dir() and unit_kind(p) not in (None, self.kind)
         }
@@ -370,6 +376,7 @@ class StagedFolder:
             "version": FORMAT_VERSION,
             "kind": self.kind,
             "complete": True,
+            **self.carried,
             **extra,
             "files": {f: (self.path / f).stat().st_size for f in files},
         }
