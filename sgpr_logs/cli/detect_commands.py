@@ -190,6 +190,20 @@ def detect(
         Optional[int],  # noqa: UP045
         typer.Option("--verify-top-k", help=help_text("retrieval.verify_top_k"), rich_help_panel=_DETECT),
     ] = None,
+    registration: Annotated[
+        Optional[bool],  # noqa: UP045
+        typer.Option(
+            "--registration/--no-registration",
+            help=help_text("verification.registration"),
+            rich_help_panel=_DETECT,
+        ),
+    ] = None,
+    min_confidence: Annotated[
+        Optional[float],  # noqa: UP045
+        typer.Option(
+            "--min-confidence", help=help_text("verification.min_confidence"), rich_help_panel=_DETECT
+        ),
+    ] = None,
     workers: Annotated[
         Optional[int],  # noqa: UP045
         typer.Option("--workers", help=help_text("workers"), min=1),

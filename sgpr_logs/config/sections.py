@@ -288,6 +288,33 @@ class VerificationConfig(Section):
     # 0.946) at a third of the cost, which matters with 20 per query.
     iterations: int = option(100, "RANSAC hypotheses per pair.", ge=1)
     seed: int = option(0, "Seed of the RANSAC sampling.")
+    # Registration of the hypotheses that pass the node check (sgpr_logs.registration; the why of
+    # each default is in registration/options.py, measured on real KITTI scans). Off by default:
+    # see docs/internals.md "Registration-verified loops" for the held-out figures.
+    registration: bool = option(
+        False, "Refine and accept loops by GICP registration of the two scans.", "--registration"
+    )
+    registration_voxel_m: float = option(0.4, "Voxel of the verification clouds.", gt=0)
+    registration_max_points: int = option(5000, "Most points of a verification cloud.", ge=1)
+    registration_max_correspondence_m: float = option(1.0, "Farthest point pair GICP matches.", gt=0)
+    registration_overlap_radius_m: float = option(
+        0.5, "Distance within which a point overlaps the other scan.", gt=0
+    )
+    registration_iterations: int = option(20, "Most GICP iterations per hypothesis.", ge=1)
+    # Set by benchmarks/calibrate_confidence.py: see registration/options.py `information_scale`.
+    registration_information_scale: float = option(
+        1.0, "Factor on the registration's Hessian for a loop edge's information.", gt=0
+    )
+    registration_memory_mb: float = option(
+        256.0, "Verification clouds kept in memory (MiB); the rest is spilled to a temporary folder.", ge=0
+    )
+    min_overlap: float = option(
+        0.3, "Fewest overlap (share of points within the radius) of an accepted loop.", ge=0, le=1
+    )
+    # Set by benchmarks/calibrate_confidence.py (validation seeds 5100-5105).
+    min_confidence: float = option(
+        0.5, "Fewest calibrated confidence of an accepted loop.", "--min-confidence", ge=0, le=1
+    )
 
 
 class OutputsConfig(Section):

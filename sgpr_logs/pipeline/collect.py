@@ -21,17 +21,25 @@ from sgpr_logs.records import NodeGraph, PosedScan
 
 if TYPE_CHECKING:
     from sgpr_logs.reader.topic_roles import TopicRoles
+    from sgpr_logs.registration import VerificationClouds
 
 
 def collect_keyframes(
-    path: Path, cfg: DetectConfig, stages: Stages, model: PlaceModel, timer: Timer, progress: Progress
+    path: Path,
+    cfg: DetectConfig,
+    stages: Stages,
+    model: PlaceModel,
+    timer: Timer,
+    progress: Progress,
+    clouds: VerificationClouds | None = None,
 ) -> tuple[Keyframes, str, str]:
-    """(keyframes, fixed frame, cloud topic) of the log at `path`."""
+    """(keyframes, fixed frame, cloud topic) of the log at `path`; with `clouds` each keyframe's
+    verification cloud is built into it while its scan is decoded (registration)."""
     with timer("read"):
         the_log = stages.open_log(path, cfg.read)
     roles = the_log.roles
     cloud_topic = roles.cloud_topic
-    collector = KeyframeCollector(cfg, stages, model, timer, progress)
+    collector = KeyframeCollector(cfg, stages, model, timer, progress, clouds)
     try:
         progress.start("read", _scan_count(the_log))
         fixed_frame = collector.stream(the_log, path, cloud_topic)
@@ -77,9 +85,17 @@ class KeyframeCollector:
     """
 
     def __init__(
-        self, cfg: DetectConfig, stages: Stages, model: PlaceModel, timer: Timer, progress: Progress
+        self,
+        cfg: DetectConfig,
+        stages: Stages,
+        model: PlaceModel,
+        timer: Timer,
+        progress: Progress,
+        clouds: VerificationClouds | None = None,
     ) -> None:
         self.cfg, self.stages, self.model, self.timer, self.progress = cfg, stages, model, timer, progress
+        self.clouds = clouds
+        self.n_kept = 0  # keyframes read so far: the index of the next one
         self.kfs = Keyframes()
         self.motion = checks.Motion()
         self.label_samples: list[np.ndarray] = []
@@ -132,6 +148,10 @@ class KeyframeCollector:
                     checks.label_sample(labels),
                 )
                 self.inflight.append((record, pool.submit(scan.xyz, labels)))
+                if self.clouds is not None:  # while the points are decoded: they are not kept
+                    with self.timer("clouds"):
+                        self.clouds.add(self.n_kept, scan.xyz)
+                self.n_kept += 1
                 del ps, scan, labels  # the cloud lives on only in the graph builder's queue
                 self._take(max_inflight)
             self._take(0)

@@ -16,7 +16,7 @@ from sgpr_logs.detector import STATUS_ACCEPTED
 from sgpr_logs.errors import ConfigError, printable
 from sgpr_logs.pipeline.keyframes import Keyframes
 from sgpr_logs.transforms import poses_from, poses_to_tq, relative_pose
-from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, POSE_COLUMNS
+from sgpr_logs.writers.csv_tables import CANDIDATE_COLUMNS, GT_COLUMNS, POSE_COLUMNS, REGISTRATION_COLUMNS
 
 if TYPE_CHECKING:
     from sgpr_logs.pipeline.run import Run
@@ -77,9 +77,15 @@ def pose_matrices(df: pd.DataFrame, prefix: str = "") -> np.ndarray:
 
 
 def candidate_frame(
-    table, stamps: np.ndarray, pose: np.ndarray, inliers: np.ndarray, residual: np.ndarray
+    table,
+    stamps: np.ndarray,
+    pose: np.ndarray,
+    inliers: np.ndarray,
+    residual: np.ndarray,
+    registration: Any = None,
 ) -> pd.DataFrame:
-    """loop_candidates.csv's table from the decided rows and their geometric estimates."""
+    """loop_candidates.csv's table from the decided rows and their geometric estimates; with a
+    `registration_check.RegistrationChecked` also its columns (REGISTRATION_COLUMNS)."""
     df = pd.DataFrame(
         {
             "query_index": table.query.astype(np.int64),
@@ -97,7 +103,15 @@ def candidate_frame(
     df["residual"] = residual
     df["rank"] = table.rank.astype(np.int64)
     df["status"] = table.status.astype(str)
-    return df[CANDIDATE_COLUMNS]
+    if registration is None:
+        return df[CANDIDATE_COLUMNS]
+    for name in ("confidence", "overlap", "fitness", "rmse", "uniqueness"):
+        df[name] = np.asarray(getattr(registration, name), dtype=np.float64)
+    rejection = np.asarray(registration.rejection, dtype=object).copy()
+    other = (rejection == "") & (df["status"].to_numpy() != STATUS_ACCEPTED)
+    rejection[other] = df["status"].to_numpy()[other]  # not decided by registration: the status
+    df["rejection"] = rejection.astype(str)
+    return df[CANDIDATE_COLUMNS + REGISTRATION_COLUMNS]
 
 
 def versions() -> dict[str, str]:
@@ -142,13 +156,19 @@ def write_outputs(out_dir: Path, run: Run) -> list[Path]:
         np.save(f, run.E, allow_pickle=False)
     files.append(out_dir / "embeddings.npy")
     acc = candidates[candidates["accepted"]]
-    loops = []
-    for q, m, *vals in acc[["query_index", "match_index", *POSE_COLUMNS]].itertuples(index=False):
+    loops: list[tuple] = []
+    rows = np.flatnonzero(candidates["accepted"].to_numpy())
+    cols = ["query_index", "match_index", *POSE_COLUMNS]
+    for row, (q, m, *vals) in zip(rows, acc[cols].itertuples(index=False), strict=True):
         if np.isfinite(vals).all():
             T = pose_matrices(pd.DataFrame([vals], columns=POSE_COLUMNS))[0]
         else:  # no geometric estimate: the odometry's relative pose is the best guess
             T = relative_pose(poses[q], poses[m])
-        loops.append((int(q), int(m), T))
+        info = None if run.loop_information is None else run.loop_information[row]
+        if info is not None and np.isfinite(info).all():  # the registration's (rotation first)
+            loops.append((int(q), int(m), T, info))
+        else:
+            loops.append((int(q), int(m), T))
     files.append(write_g2o(out_dir / "posegraph.g2o", poses, loops))
     if cfg.outputs.write_mcap or run.input_mcap is not None:
         from sgpr_logs.writers.mcap_channels import write_loops_mcap

@@ -77,11 +77,28 @@ def run_detection(
 
 
 def run_stages(run: Run) -> DetectionResult:
-    """The stages in order; each reads and fills `run` (files go to `run.stage_dir`, None: none)."""
+    """The stages in order; each reads and fills `run` (files go to `run.stage_dir`, None: none).
+    With `verification.registration` the verification clouds live in a temporary spill folder
+    (in the staged results folder) removed before the results are committed."""
+    store = None
+    v = run.cfg.verification
+    if v.registration and v.enabled:
+        from sgpr_logs.pipeline.registration_check import CloudStore
+
+        store = CloudStore(run.cfg, run.stage_dir)
+    try:
+        return _run_stages(run, store)
+    finally:
+        if store is not None:
+            store.close()
+
+
+def _run_stages(run: Run, store: Any) -> DetectionResult:
     with run.timer("model"):
         run.model = model = run.stages.load_model(run.cfg)
+    clouds = None if store is None else store.clouds
     kfs, run.fixed_frame, cloud_topic = collect_keyframes(
-        run.path, run.cfg, run.stages, model, run.timer, run.progress
+        run.path, run.cfg, run.stages, model, run.timer, run.progress, clouds
     )
     run.take_keyframes(kfs, cloud_topic)
     with run.timer("score"):
@@ -97,7 +114,9 @@ def run_stages(run: Run) -> DetectionResult:
             usable=kfs.usable,
         )
     with run.timer("geometry"):
-        found = verify(matches, kfs.graphs, run.travelled, run.cfg, run.progress)
+        found = verify(matches, kfs.graphs, run.travelled, run.cfg, run.progress, clouds, run.poses)
+    if store is not None:
+        store.close()  # before the results folder is written and committed
     run.make_tables(found)
     with run.timer("evaluate"):
         run.evaluate(matches, found)
@@ -131,6 +150,7 @@ class Run:
     report: Any = None
     evaluation: dict | None = None
     files: list[Path] = field(default_factory=list)
+    loop_information: np.ndarray | None = None  # (candidates, 6, 6) rotation first, registration
 
     def take_keyframes(self, kfs: Keyframes, cloud_topic: str) -> None:
         """The arrays the later stages use; refuses stamps that go backwards."""
@@ -157,7 +177,11 @@ class Run:
         self.pairs = pair_accumulator(self.gt, self.stamps, self.cfg)
 
     def make_tables(self, found: Verified) -> None:
-        self.candidates = candidate_frame(found.table, self.stamps, found.pose, found.inliers, found.residual)
+        self.candidates = candidate_frame(
+            found.table, self.stamps, found.pose, found.inliers, found.residual, found.registration
+        )
+        if found.registration is not None:  # loop edges' information, by candidate row
+            self.loop_information = found.registration.information
         if self.gt is None:  # why there is no evaluation, for the CLI to say (and API users to read)
             n_gt = sum(g is not None for g in self.kfs.gt_poses)
             self.candidates.attrs["no_evaluation"] = no_evaluation_reason(

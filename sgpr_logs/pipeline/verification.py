@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -19,10 +19,13 @@ from sgpr_logs.detector import (
 )
 from sgpr_logs.pipeline import workers
 from sgpr_logs.pipeline.stages import Progress
-from sgpr_logs.transforms import matrices_to_quats
+from sgpr_logs.transforms import matrices_to_quats, poses_from
 
 if TYPE_CHECKING:
     from sgpr_logs.geometry_check import CheckOptions
+    from sgpr_logs.pipeline.registration_check import RegistrationChecked
+
+STATUS_REGISTRATION = "registration_rejected"
 
 GEOMETRY_TASK = 64  # queries per task handed to a geometry worker
 GEOMETRY_MIN_PARALLEL = 256  # fewer queries are checked here: forking would cost more than it saves
@@ -38,14 +41,23 @@ class Verified:
     inliers: np.ndarray  # (n,) -1 where not checked
     residual: np.ndarray
     verified_best: tuple[np.ndarray, np.ndarray] | None
+    registration: RegistrationChecked | None = None  # with `verification.registration`
 
 
 def verify(
-    matches: Matches, graphs: list, travelled: np.ndarray, cfg: DetectConfig, progress: Progress
+    matches: Matches,
+    graphs: list,
+    travelled: np.ndarray,
+    cfg: DetectConfig,
+    progress: Progress,
+    clouds: Any = None,
+    poses: np.ndarray | None = None,
 ) -> Verified:
     """SG-PR shortlists `verify_top_k` places per query, the geometric check re-ranks them (see
     detector.rerank_by_geometry), the best `top_k` are candidates; without re-ranking the
-    candidates above the threshold are checked."""
+    candidates above the threshold are checked. With `clouds` (a `VerificationClouds`, when
+    `verification.registration` is on) the candidates that pass are registered and decided on
+    the points (pipeline.registration_check); `poses` are the keyframes' odometry poses."""
     n = len(travelled)
     verified_best = None
     if cfg.verification.enabled and cfg.retrieval.verify_top_k > 0:
@@ -64,8 +76,27 @@ def verify(
     else:
         rows = select_candidates(matches, cfg.retrieval.threshold, cfg.retrieval.all_queries)
         ok, pose, inliers, residual = check_rows(rows, graphs, cfg, progress)
-    table = decide(rows, cfg.retrieval.threshold, travelled, cfg.retrieval.nms_radius_m, ok)
-    return Verified(table, pose, inliers, residual, verified_best)
+    if clouds is None or ok is None:
+        table = decide(rows, cfg.retrieval.threshold, travelled, cfg.retrieval.nms_radius_m, ok)
+        return Verified(table, pose, inliers, residual, verified_best)
+    from sgpr_logs.pipeline.registration_check import check_registration
+
+    assert poses is not None
+    todo = ok & (rows.score >= cfg.retrieval.threshold) & np.isfinite(pose).all(axis=1)
+    T_node = np.full((len(todo), 4, 4), np.nan)
+    if todo.any():
+        T_node[todo] = poses_from(pose[todo, :3], pose[todo, 3:])
+    nodes = np.asarray([len(g.classes) for g in graphs], dtype=np.int64)
+    reg = check_registration(clouds, rows.query, rows.match, todo, T_node, inliers, nodes, poses, cfg)
+    table = decide(
+        rows, cfg.retrieval.threshold, travelled, cfg.retrieval.nms_radius_m, ok & ~(todo & ~reg.passed)
+    )
+    table.status[todo & ~reg.passed] = STATUS_REGISTRATION
+    pose = pose.copy()
+    if reg.registered.any():  # the registration's relative pose replaces the node estimate
+        T = reg.T[reg.registered]
+        pose[reg.registered] = np.c_[T[:, :3, 3], matrices_to_quats(T[:, :3, :3])]
+    return Verified(table, pose, inliers, residual, verified_best, reg)
 
 
 def check_rows(rows: Matches, graphs: list, cfg: DetectConfig, progress: Progress, every_row: bool = False):

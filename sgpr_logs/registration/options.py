@@ -1,13 +1,21 @@
-"""Options of the verification clouds and their registration, in one frozen dataclass (the lead
-moves them into the config tree). Defaults measured on real KITTI HDL-64E scans, see
-benchmarks/bench_registration.py and tests/test_registration_real.py."""
+"""Options of the verification clouds and their registration, in one frozen dataclass. The values a
+user sets live in the config tree (`verification.registration_*`, one definition: the defaults
+below are read from it, `from_config` builds the options of a run). Defaults measured on real
+KITTI HDL-64E scans, see benchmarks/bench_registration.py and tests/test_registration_real.py."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
+from sgpr_logs.config.sections import VerificationConfig
 from sgpr_logs.errors import ConfigError
+
+_TREE = VerificationConfig.model_fields
+
+
+def _tree(name: str):
+    return _TREE[name].default
 
 
 @dataclass(frozen=True)
@@ -37,17 +45,29 @@ class RegistrationOptions:
       pipeline forks workers per shortlist already, so threads inside would compete with them.
     """
 
-    voxel_m: float = 0.4
-    max_points: int = 5000
+    voxel_m: float = _tree("registration_voxel_m")
+    max_points: int = _tree("registration_max_points")
     covariance_neighbors: int = 10
-    max_correspondence_m: float = 1.0
-    overlap_radius_m: float = 0.5
-    max_iterations: int = 20
+    max_correspondence_m: float = _tree("registration_max_correspondence_m")
+    overlap_radius_m: float = _tree("registration_overlap_radius_m")
+    max_iterations: int = _tree("registration_iterations")
     rotation_eps_rad: float = math.radians(0.1)
     translation_eps_m: float = 1e-3
-    information_scale: float = 1.0
+    information_scale: float = _tree("registration_information_scale")
     min_points: int = 50
     num_threads: int = 1
+
+    @classmethod
+    def from_config(cls, verification: VerificationConfig) -> RegistrationOptions:
+        """The options a run's `verification` section sets (the rest at their defaults)."""
+        return cls(
+            voxel_m=verification.registration_voxel_m,
+            max_points=verification.registration_max_points,
+            max_correspondence_m=verification.registration_max_correspondence_m,
+            overlap_radius_m=verification.registration_overlap_radius_m,
+            max_iterations=verification.registration_iterations,
+            information_scale=verification.registration_information_scale,
+        )
 
     def __post_init__(self) -> None:
         positive = {

@@ -23,6 +23,10 @@ CANDIDATE_COLUMNS = [
     "rank",
     "status",
 ]
+# Written after CANDIDATE_COLUMNS when `verification.registration` is on (pipeline.registration_check):
+# the calibrated confidence, the fit's overlap / fitness / rmse, the uniqueness against the best
+# hypothesis at another place, and why a row was not accepted ("" when it was).
+REGISTRATION_COLUMNS = ["confidence", "overlap", "fitness", "rmse", "uniqueness", "rejection"]
 KEYFRAME_COLUMNS = ["index", "stamp_ns", "scan_index", *POSE_COLUMNS, "nodes", "points"]
 GT_COLUMNS = [f"gt_{c}" for c in POSE_COLUMNS]
 VERIFIED_COLUMNS = ["verified_match", "verified_confidence"]  # with the geometric check
@@ -78,7 +82,8 @@ def write_candidates(path: str | Path, candidates: pd.DataFrame) -> Path:
     missing = [c for c in CANDIDATE_COLUMNS if c not in candidates.columns]
     if missing:
         raise ValueError(f"candidate table lacks columns {missing}")
-    return write_csv(path, candidates[CANDIDATE_COLUMNS])
+    extra = [c for c in REGISTRATION_COLUMNS if c in candidates.columns]
+    return write_csv(path, candidates[CANDIDATE_COLUMNS + extra])
 
 
 def write_keyframes(path: str | Path, keyframes: pd.DataFrame) -> Path:
@@ -88,7 +93,9 @@ def write_keyframes(path: str | Path, keyframes: pd.DataFrame) -> Path:
 
 def read_candidates(path: str | Path) -> pd.DataFrame:
     """loop_candidates.csv back as typed columns (accepted as bool, inliers as nullable int)."""
-    df = pd.read_csv(path, dtype={"status": str}, keep_default_na=False, na_values=[""])
+    df = pd.read_csv(path, dtype={"status": str, "rejection": str}, keep_default_na=False, na_values=[""])
     df["accepted"] = df["accepted"].astype(str).str.lower() == "true"
+    if "rejection" in df.columns:
+        df["rejection"] = df["rejection"].fillna("")
     df["inliers"] = df["inliers"].astype("Int64")
     return df

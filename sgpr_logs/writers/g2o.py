@@ -70,17 +70,20 @@ def _info_text(info: np.ndarray) -> str:
 def write_g2o(
     path: str | Path,
     poses: np.ndarray,
-    loops: list[tuple[int, int, np.ndarray]],
+    loops: list[tuple],
     odometry_information: np.ndarray = ODOMETRY_INFORMATION,
     loop_information: np.ndarray = LOOP_INFORMATION,
 ) -> Path:
-    """Vertices from keyframe poses (N, 4, 4); odometry edges i -> i+1; loop edges (q, m, T_q_m)."""
+    """Vertices from keyframe poses (N, 4, 4); odometry edges i -> i+1; loop edges (q, m, T_q_m)
+    with `loop_information`, or (q, m, T_q_m, information) with their own, rotation first (the
+    registration's, GTSAM order), converted here by `to_g2o_information`."""
     lines = [f"VERTEX_SE3:QUAT {i} {_se3_text(T)}" for i, T in enumerate(poses)]
     for i in range(len(poses) - 1):
         rel = relative_pose(poses[i], poses[i + 1])
         lines.append(f"EDGE_SE3:QUAT {i} {i + 1} {_se3_text(rel)} {_info_text(odometry_information)}")
-    for q, m, T in loops:
-        lines.append(f"EDGE_SE3:QUAT {int(q)} {int(m)} {_se3_text(T)} {_info_text(loop_information)}")
+    for q, m, T, *own in loops:
+        info = to_g2o_information(own[0]) if own else loop_information
+        lines.append(f"EDGE_SE3:QUAT {int(q)} {int(m)} {_se3_text(T)} {_info_text(info)}")
     if len(poses):
         lines.append("FIX 0")
     with atomic_write(path, "w") as f:
