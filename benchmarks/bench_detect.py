@@ -3,6 +3,11 @@ and peak memory for two drive lengths (each in its own process, so ru_maxrss is 
 
     python benchmarks/bench_detect.py                 # 10-minute drive, lengths 5 and 10 minutes
     python benchmarks/bench_detect.py --minutes 20 --lengths 600,1200
+    python benchmarks/bench_detect.py --log some.mcap --registration both   # any log, as it is
+
+Each length runs with registration (`verification.registration`) off and on (`--registration
+both`, the default) and prints the verification time (the geometry stage: node check, and with
+registration the GICP of the node-checked candidates) per candidate row, with the ratio.
 
 The drive is simulated once and cached in scratch/ (the shorter length is its first part, copied
 record by record), so reruns only time the detection. Each run is preceded by one plain read of
@@ -185,7 +190,11 @@ def main() -> None:
     ap.add_argument("--weights", default=None, help="model weights (default: shipped, else the authors')")
     ap.add_argument("--keyframe-distance", type=float, default=None, help="keyframe spacing (default 1 m)")
     ap.add_argument("--workers", type=int, default=None, help="graph worker processes (default: detect's)")
+    ap.add_argument("--registration", choices=["off", "on", "both"], default="both")
+    ap.add_argument("--log", type=Path, default=None, help="time this log instead of the simulated drive")
     args = ap.parse_args()
+    if args.log is not None:
+        return run_lengths(args, args.log, [log_span_s(args.log)[1]])
     full = SCRATCH / f"drive_seed{SEED}_{args.minutes:g}min.mcap"
     if not full.is_file():
         simulate(full, args.minutes)
@@ -194,6 +203,12 @@ def main() -> None:
     if args.simulate_only:
         return
     lengths = [float(v) for v in args.lengths.split(",")] if args.lengths else [span / 2, span]
+    run_lengths(args, full, lengths)
+
+
+def run_lengths(args: argparse.Namespace, full: Path, lengths: list[float]) -> None:
+    _, span = log_span_s(full)
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.registration]
     opts: dict = {"weights": args.weights or default_weights()}
     if args.keyframe_distance:
         opts["keyframes.distance_m"] = args.keyframe_distance
@@ -201,16 +216,18 @@ def main() -> None:
         opts["workers"] = args.workers
     print(f"options: {opts}")
     rows = []
-    for seconds in lengths:
+    for seconds, registration in [(sec, on) for sec in lengths for on in modes]:
         log = full if seconds >= span else SCRATCH / f"{full.stem}_first{seconds:.0f}s.mcap"
         if not log.is_file():
             truncate(full, log, seconds)
         raw = read_seconds(log)
-        r = run_child(log, SCRATCH / f"out_{log.stem}", opts)
+        tag = "_registration" if registration else ""
+        r = run_child(log, SCRATCH / f"out_{log.stem}{tag}", {**opts, "registration": registration})
         s = r["summary"]
-        rows.append((seconds, s, r))
+        rows.append((seconds, s, r, registration))
         print(
-            f"\n{log.name}: {s['keyframes']} keyframes, {s['candidates']} candidates, "
+            f"\n{log.name}, registration {'on' if registration else 'off'}: "
+            f"{s['keyframes']} keyframes, {s['candidates']} candidates, "
             f"{s['accepted']} accepted"
             + (f", F1-max {s['f1_max']:.3f}" if s.get("f1_max") is not None else "")
         )
@@ -229,14 +246,26 @@ def main() -> None:
             f"workers together; peak RSS {r['ru_maxrss_mb']:.0f} MB main process, "
             f"{r['children_maxrss_mb']:.0f} MB the largest worker (shared pages counted in both)"
         )
-    print("\nlength_s  keyframes  process_s  x_real_time  peak_pss_mb  main_rss_mb  worker_rss_mb")
-    for _seconds, s, r in rows:
+    print(
+        "\nlength_s  reg  keyframes  candidates  process_s  x_real_time  verify_ms_per_candidate  "
+        "peak_pss_mb  main_rss_mb  worker_rss_mb"
+    )
+    per_candidate: dict[float, dict[bool, float]] = {}
+    for seconds, s, r, registration in rows:
         pss = r["peak_pss_mb"] if r["peak_pss_mb"] is not None else float("nan")
+        verify_ms = 1e3 * s["seconds"]["geometry"] / max(s["candidates"], 1)
+        per_candidate.setdefault(seconds, {})[registration] = verify_ms
         print(
-            f"{s['log_duration_s']:8.1f}  {s['keyframes']:9d}  {r['process_s']:9.1f}  "
-            f"{s['log_duration_s'] / r['process_s']:11.1f}  {pss:11.0f}  {r['ru_maxrss_mb']:11.0f}  "
-            f"{r['children_maxrss_mb']:13.0f}"
+            f"{s['log_duration_s']:8.1f}  {'on ' if registration else 'off'}  {s['keyframes']:9d}  "
+            f"{s['candidates']:10d}  {r['process_s']:9.1f}  {s['log_duration_s'] / r['process_s']:11.1f}  "
+            f"{verify_ms:23.2f}  {pss:11.0f}  {r['ru_maxrss_mb']:11.0f}  {r['children_maxrss_mb']:13.0f}"
         )
+    for seconds, ms in per_candidate.items():
+        if len(ms) == 2:
+            print(
+                f"length {seconds:.0f} s: verification {ms[True]:.2f} ms per candidate with registration, "
+                f"{ms[False]:.2f} without: {ms[True] / max(ms[False], 1e-9):.2f}x"
+            )
 
 
 if __name__ == "__main__":

@@ -190,13 +190,13 @@ def fit(cache: Path) -> None:
     for name in ("overlap", "uniqueness", "rmse"):
         t, f = r.loc[r["true"], name], r.loc[~r["true"], name]
         print(
-            f"{name}: true median {t.median():.3f} min {t.min():.3f}; false median {f.median():.3f} max {f.max():.3f}"
+            f"{name}: true median {t.median():.3f} min {t.min():.3f}; false median {f.median():.3f}", end=""
         )
+        print(f" max {f.max():.3f}")
     if d2:
         med = float(np.median(d2))
-        print(
-            f"information scale = {CHI2_6_MEDIAN / med:.4g} (median Mahalanobis^2 {med:.4g}, {len(d2)} true loops)"
-        )
+        print(f"information scale = {CHI2_6_MEDIAN / med:.4g}", end="")
+        print(f" (median Mahalanobis^2 {med:.4g}, {len(d2)} true loops)")
 
 
 def figures(c: pd.DataFrame, k: pd.DataFrame, nms_m: float = 5.0) -> dict:
