@@ -25,10 +25,10 @@ REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "sample_logs" / "town.mcap"
 
 
-def block(width: float, depth: float, poles: np.ndarray, n: int = 60_000, seed: int = 0):
+def block(width: float, depth: float, poles: np.ndarray, n: int = 60_000, seed: int = 0) -> np.ndarray:
     """Points of a street block seen from its middle: the road near the sensor, two façades
-    `width` apart with a cross street at `depth`, and poles (k, 2): a revisit repeats all of it, a look-alike block of
-    another size and other poles repeats only the road. Sensor frame, float32."""
+    `width` apart with a cross street at `depth`, and poles (k, 2): a revisit repeats all of it,
+    a look-alike block of another size and other poles only the road. Sensor frame, float32."""
     rng = np.random.default_rng(seed)
     u = rng.uniform(size=(n, 2))
     part = rng.integers(0, 5, n)
