@@ -8,8 +8,8 @@ occluded sector) and detect runs are cached in --cache (delete a run's folder to
 
 `fit` runs detect with registration on and every gate open (min overlap and confidence 0, the
 information scale 1), labels every registered hypothesis by the ground truth (true: ground-truth
-distance under 3 m and the estimated relative pose within 1 m and 3 degrees), fits the logistic
-model of `pipeline.registration_check.FEATURES` (L2-regularised IRLS), picks the lowest confidence
+distance under 3 m and the estimated relative pose within 1 m and 3 degrees; wrong: over 5 m or
+the pose off), fits the logistic model (target: not wrong) of `pipeline.registration_check.FEATURES` (L2-regularised IRLS), picks the lowest confidence
 threshold whose precision on validation is at least 0.995, and the information scale: the median
 Mahalanobis distance^2 of the true loops' pose errors under the raw Hessian against chi2(6)'s
 median (5.35), so that the scaled information's sigmas match the measured errors. It prints the
@@ -107,7 +107,10 @@ def labelled(out: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     return c, k
 
 
-def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2) -> tuple[float, np.ndarray]:
+L2 = 1.0  # on standardised features: 1e-2 puts weights of 40-70 on collinear features (a step)
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = L2) -> tuple[float, np.ndarray]:
     mu, sd = X.mean(axis=0), X.std(axis=0) + 1e-9
     Z = np.c_[np.ones(len(X)), (X - mu) / sd]
     w = np.zeros(Z.shape[1])
@@ -165,10 +168,13 @@ def fit(cache: Path) -> None:
             d2.append(float(xi @ H @ xi))
     r = pd.concat(rows, ignore_index=True)
     X = np.concatenate(Xs)
-    y = r["true"].to_numpy(float)
+    # The target is "not a wrong loop" (the acceptance's definition): a pose right within 1 m / 3
+    # degrees at 3-5 m is a good pose-graph edge, neither true nor wrong by distance.
+    y = (~r["wrong"]).to_numpy(float)
     b0, coef = fit_logistic(X, y)
     conf = 1 / (1 + np.exp(-(b0 + X @ coef)))
-    print(f"validation: {len(r)} registered hypotheses, {int(y.sum())} true, seeds {VALIDATION}")
+    n_true, n_wrong = int(r["true"].sum()), int(len(y) - y.sum())
+    print(f"validation: {len(r)} registered hypotheses, {n_true} true, {n_wrong} wrong")
     print(
         "CONFIDENCE_MODEL =",
         json.dumps(
@@ -186,9 +192,9 @@ def fit(cache: Path) -> None:
         i = good[-1]
         thr = float(conf[order][i])
         kept = tp[i] / y.sum()
-        print(f"min_confidence = {thr:.4f}: {i + 1} kept, precision {prec[i]:.4f}, true kept {kept:.3f}")
+        print(f"min_confidence = {thr:.4f}: {i + 1} kept, precision {prec[i]:.4f}, good kept {kept:.3f}")
     for name in ("overlap", "uniqueness", "rmse"):
-        t, f = r.loc[r["true"], name], r.loc[~r["true"], name]
+        t, f = r.loc[r["true"], name], r.loc[r["wrong"], name]
         print(
             f"{name}: true median {t.median():.3f} min {t.min():.3f}; false median {f.median():.3f}", end=""
         )

@@ -301,9 +301,10 @@ class VerificationConfig(Section):
         0.5, "Distance within which a point overlaps the other scan.", gt=0
     )
     registration_iterations: int = option(20, "Most GICP iterations per hypothesis.", ge=1)
-    # Set by benchmarks/calibrate_confidence.py: see registration/options.py `information_scale`.
+    # benchmarks/calibrate_confidence.py: the median Mahalanobis distance^2 of the validation loops'
+    # pose errors under the raw Hessian is 8.38 (241 loops), chi2(6)'s median 5.35: 5.35 / 8.38.
     registration_information_scale: float = option(
-        1.0, "Factor on the registration's Hessian for a loop edge's information.", gt=0
+        0.64, "Factor on the registration's Hessian for a loop edge's information.", gt=0
     )
     registration_memory_mb: float = option(
         256.0, "Verification clouds kept in memory (MiB); the rest is spilled to a temporary folder.", ge=0
@@ -311,9 +312,10 @@ class VerificationConfig(Section):
     min_overlap: float = option(
         0.3, "Fewest overlap (share of points within the radius) of an accepted loop.", ge=0, le=1
     )
-    # Set by benchmarks/calibrate_confidence.py (validation seeds 5100-5105).
+    # benchmarks/calibrate_confidence.py: the lowest threshold with a precision of 0.995 on the
+    # validation seeds 5100-5105 is 0.708 (529 of 531 registered hypotheses kept, 2 wrong).
     min_confidence: float = option(
-        0.5, "Fewest calibrated confidence of an accepted loop.", "--min-confidence", ge=0, le=1
+        0.71, "Fewest calibrated confidence of an accepted loop.", "--min-confidence", ge=0, le=1
     )
 
 

@@ -38,17 +38,21 @@ REJECT_OVERLAP = "overlap"
 REJECT_CONFIDENCE = "confidence"
 
 FEATURES = ("overlap", "rmse", "inlier_share", "log_inliers", "uniqueness")
-# Logistic model: confidence = 1 / (1 + exp(-(b0 + sum b_i * feature_i))), features as `features`.
-# Fitted by `python benchmarks/calibrate_confidence.py` on validation drives (seeds 5100-5105, 32
-# beams, 1024 columns, 2 Hz, 1.5 km; 5103-5105 with --label-noise 0.15, 5105 also with a 30 degree
-# occluded sector), L2-regularised (1e-2) IRLS on standardised features, written here unscaled.
+# Logistic model: confidence = 1 / (1 + exp(-(intercept + sum w_f * feature_f))), features as
+# `features` gives them. Fitted by `python benchmarks/calibrate_confidence.py fit` on the validation
+# drives (simulator seeds 5100-5105, 32 beams, 1024 columns, 2 Hz, 1.5 km each; 5103-5105 with
+# --label-noise 0.15, 5105 also with a 30 degree occluded sector): 591 registered hypotheses, 62 of
+# them wrong (ground truth over 5 m apart or the pose more than 1 m / 3 degrees off), target "not
+# wrong", IRLS with an L2 penalty of 1 on standardised features, written here unstandardised.
+# Overlap carries it (true 0.51-0.91, wrong 0.22-0.56); the positive rmse weight is conditional on
+# overlap (a wrong alignment that overlaps as much fits its few pairs tighter), not a preference.
 CONFIDENCE_MODEL = {
-    "intercept": 0.0,
-    "overlap": 12.0,
-    "rmse": -10.0,
-    "inlier_share": 2.0,
-    "log_inliers": 0.5,
-    "uniqueness": 4.0,
+    "intercept": -21.308,
+    "overlap": 28.009,
+    "rmse": 9.392,
+    "inlier_share": 1.022,
+    "log_inliers": 1.284,
+    "uniqueness": 0.709,
 }
 
 
