@@ -9,7 +9,8 @@ occluded sector) and detect runs are cached in --cache (delete a run's folder to
 `fit` runs detect with registration on and every gate open (min overlap and confidence 0, the
 information scale 1), labels every registered hypothesis by the ground truth (true: ground-truth
 distance under 3 m and the estimated relative pose within 1 m and 3 degrees; wrong: over 5 m or
-the pose off), fits the logistic model (target: not wrong) of `pipeline.registration_check.FEATURES` (L2-regularised IRLS), picks the lowest confidence
+the pose off), fits the logistic model (target: not wrong) of
+`pipeline.registration_check.FEATURES` (L2-regularised IRLS), picks the lowest confidence
 threshold whose precision on validation is at least 0.995, and the information scale: the median
 Mahalanobis distance^2 of the true loops' pose errors under the raw Hessian against chi2(6)'s
 median (5.35), so that the scaled information's sigmas match the measured errors. It prints the

@@ -36,8 +36,9 @@ class RegistrationOptions:
       defaults; its convergence test is on the step, not the cost. From 0.5 m / 5 degrees off the
       real scans converge in 4-9 steps, from 1 m / 10 degrees in at most 13; a wrong place runs to
       the cap, so the cap is most of what a rejected hypothesis costs.
-    - `information_scale` 1.0: the information matrix is small_gicp's Hessian times this (see
-      `Registration.information`); to be calibrated on validation drives.
+    - `information_scale` 0.64: the information matrix is small_gicp's Hessian times this (see
+      `Registration.information`), so that the loops' pose errors on the simulator's validation
+      drives have chi2(6)'s median Mahalanobis distance (benchmarks/calibrate_confidence.py).
     - `min_points` 50: fewer points cannot pin six degrees of freedom; such pairs are not tried.
     - `num_threads` 1: small_gicp's OpenMP threads inside one registration. One thread is
       reproducible to the bit; with more, small_gicp sums the Hessian per thread under a guided
