@@ -29,8 +29,8 @@ import pandas as pd
 from sgpr_logs.posegraph.alignment import ate_rmse
 from sgpr_logs.posegraph.options import OptimizeOptions
 from sgpr_logs.posegraph.results_graph import ResultsGraph, read_results_graph
-from sgpr_logs.posegraph.solve import Solution, solve
-from sgpr_logs.transforms import invert, poses_to_tq, rotation_angle_deg
+from sgpr_logs.posegraph.solve import Solution, loop_residuals, solve
+from sgpr_logs.transforms import poses_to_tq
 
 log = logging.getLogger(__name__)
 
@@ -80,15 +80,6 @@ class OptimizeReport:
         return int((~self.loops["kept"]).sum())
 
 
-def _gt_errors(g: ResultsGraph) -> tuple[np.ndarray, np.ndarray]:
-    t, r = np.zeros(len(g.loops)), np.zeros(len(g.loops))
-    assert g.gt_poses is not None
-    for k, e in enumerate(g.loops):
-        D = invert(e.T_ij) @ invert(g.gt_poses[e.i]) @ g.gt_poses[e.j]
-        t[k], r[k] = float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
-    return t, r
-
-
 def loop_table(g: ResultsGraph, s: Solution) -> pd.DataFrame:
     """loops.csv's rows, in loop_candidates.csv order."""
     q = np.array([e.i for e in g.loops], dtype=np.int64)
@@ -111,7 +102,7 @@ def loop_table(g: ResultsGraph, s: Solution) -> pd.DataFrame:
         }
     )
     if g.gt_poses is not None:
-        t, r = _gt_errors(g)
+        t, r = loop_residuals(g.gt_poses, g.loops)
         df["gt_translation_error_m"], df["gt_rotation_error_deg"] = t, r
         df["gt_wrong"] = (t > WRONG_LOOP_M) | (r > WRONG_LOOP_DEG)
     return df

@@ -46,7 +46,9 @@ class Solution:
     seconds: float
 
 
-def _residuals(poses: np.ndarray, loops: list[Edge]) -> tuple[np.ndarray, np.ndarray]:
+def loop_residuals(poses: np.ndarray, loops: list[Edge]) -> tuple[np.ndarray, np.ndarray]:
+    """Per loop, the translation (m) and angle (deg) of measurement^-1 * (X_i^-1 X_j) at `poses`
+    (the odometry, the solution, or the ground truth)."""
     t, r = np.zeros(len(loops)), np.zeros(len(loops))
     for k, e in enumerate(loops):
         D = invert(e.T_ij) @ invert(poses[e.i]) @ poses[e.j]
@@ -133,8 +135,8 @@ def solve(poses: np.ndarray, odometry: list[Edge], loops: list[Edge], options: O
         weights = np.array([kernel.weight(float(np.sqrt(c))) for c in chi2_after])
     kept = weights >= (0.5 if options.method == "gnc" else options.kept_weight)
     out = _poses(result, n)
-    t0, r0 = _residuals(poses, loops)
-    t1, r1 = _residuals(out, loops)
+    t0, r0 = loop_residuals(poses, loops)
+    t1, r1 = loop_residuals(out, loops)
     return Solution(
         out, weights, kept, chi2_before, chi2_after, t0, t1, r0, r1, time.perf_counter() - started
     )
