@@ -157,16 +157,21 @@ def test_g2o_order_is_translation_first_and_round_trips() -> None:
         to_g2o_information(np.eye(3))
 
 
-def test_information_through_the_g2o_writer_and_back(tmp_path: Path) -> None:
-    info = spd(3)
+def two_vertex_g2o(tmp_path: Path, info: np.ndarray) -> Path:
+    """A g2o file of two vertices and one loop edge carrying `info` (rotation first)."""
     T = np.eye(4)
     T[:3, 3] = [1.0, 2.0, 0.5]
-    path = write_g2o(
+    return write_g2o(
         tmp_path / "g.g2o",
         np.stack([np.eye(4), T]),
         [(1, 0, np.linalg.inv(T))],
         loop_information=to_g2o_information(info),
     )
+
+
+def test_information_through_the_g2o_writer_and_back(tmp_path: Path) -> None:
+    info = spd(3)
+    path = two_vertex_g2o(tmp_path, info)
     loop = read_g2o(path).edges[-1]
     np.testing.assert_allclose(from_g2o_information(loop[3]), info, atol=1e-5)
 
@@ -174,14 +179,7 @@ def test_information_through_the_g2o_writer_and_back(tmp_path: Path) -> None:
 def test_gtsam_reads_the_g2o_file_back_into_its_own_order(tmp_path: Path) -> None:
     gtsam = pytest.importorskip("gtsam")
     info = spd(4)
-    T = np.eye(4)
-    T[:3, 3] = [1.0, 2.0, 0.5]
-    path = write_g2o(
-        tmp_path / "g.g2o",
-        np.stack([np.eye(4), T]),
-        [(1, 0, np.linalg.inv(T))],
-        loop_information=to_g2o_information(info),
-    )
+    path = two_vertex_g2o(tmp_path, info)
     graph, _ = gtsam.readG2o(str(path), True)
     R = graph.at(graph.size() - 1).noiseModel().R()
     np.testing.assert_allclose(R.T @ R, to_gtsam_information(info), rtol=1e-6, atol=1e-5)
